@@ -1,0 +1,46 @@
+"""The nominal mapping attitude of a forward-looking camera (CONVENTIONS.md "Camera and pose").
+
+Boresight (+z) = nadir rotated by the off-nadir angle towards the along-track direction; image
+"up" (-y) points forward along track; +x = y cross z completes a right-handed frame.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def nominal_attitude(position_moon: np.ndarray, along_track_moon: np.ndarray, off_nadir_rad) -> np.ndarray:
+    """Forward-looking attitude ``R_moon_from_cam`` (..., 3, 3).
+
+    Parameters
+    ----------
+    position_moon : (..., 3) camera centre, m, Moon frame.
+    along_track_moon : (..., 3) direction of motion (any length; only its component
+        perpendicular to the radius is used), Moon frame.
+    off_nadir_rad : (...) angle between the boresight and nadir, radians.
+    """
+    r = np.asarray(position_moon, dtype=float)
+    up = _unit(r)
+    nadir = -up
+    along = np.asarray(along_track_moon, dtype=float)
+    horizontal = along - np.sum(along * up, axis=-1, keepdims=True) * up
+    if np.any(np.linalg.norm(horizontal, axis=-1) <= 1e-12 * np.linalg.norm(along, axis=-1)):
+        raise ValueError("along-track direction is parallel to the radius; the attitude is undefined")
+    forward = _unit(horizontal)
+    alpha = np.asarray(off_nadir_rad, dtype=float)[..., None]
+    c, s = np.cos(alpha), np.sin(alpha)
+    z = c * nadir + s * forward
+    y = s * nadir - c * forward  # -y = c forward - s nadir: perpendicular to z, pointing forward
+    x = np.cross(y, z)
+    return np.stack([x, y, z], axis=-1)
+
+
+def off_nadir_angle(position_moon: np.ndarray, R_moon_from_cam: np.ndarray) -> np.ndarray:
+    """Angle between the boresight (third column of ``R_moon_from_cam``) and nadir, radians."""
+    nadir = -_unit(np.asarray(position_moon, dtype=float))
+    boresight = np.asarray(R_moon_from_cam, dtype=float)[..., :, 2]
+    return np.arccos(np.clip(np.sum(nadir * boresight, axis=-1), -1.0, 1.0))

@@ -1,0 +1,115 @@
+"""Pinhole camera intrinsics and point projection (CONVENTIONS.md "Camera and pose").
+
+A Moon-frame point ``X`` projects as ``x_cam = R_moon_from_cam.T @ (X - r)`` and
+``pixel = K @ x_cam / z``. Pixel centres sit at integer coordinates; (0, 0) is the centre of the
+top-left pixel, so a symmetric camera has its principal point at ((W - 1) / 2, (H - 1) / 2).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Mapping
+
+import numpy as np
+
+from stella.errors import InputError
+
+_FIELDS = ("fx_px", "fy_px", "cx_px", "cy_px", "width_px", "height_px")
+
+
+@dataclasses.dataclass(frozen=True)
+class Camera:
+    """Intrinsics of an undistorted pinhole camera, in pixels."""
+
+    fx_px: float
+    fy_px: float
+    cx_px: float
+    cy_px: float
+    width_px: int
+    height_px: int
+
+    def __post_init__(self) -> None:
+        for name in ("fx_px", "fy_px"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"Camera.{name} must be a positive finite number, got {value!r}")
+        for name in ("width_px", "height_px"):
+            value = getattr(self, name)
+            if int(value) != value or value <= 0:
+                raise ValueError(f"Camera.{name} must be a positive integer, got {value!r}")
+        for name in ("cx_px", "cy_px"):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"Camera.{name} must be finite, got {getattr(self, name)!r}")
+
+    @classmethod
+    def from_fov(cls, width_px: int, height_px: int, fov_deg: float) -> "Camera":
+        """Square-pixel camera with horizontal field of view ``fov_deg``, centred principal point.
+
+        ``f = W / (2 tan(fov / 2))``: a 1024 px wide image with a 60 deg FOV has f = 886.81 px,
+        the calibration of the authors' public pipeline (DOMAIN.md section 4).
+        """
+        if not 0 < fov_deg < 180:
+            raise ValueError(f"fov_deg must lie in (0, 180), got {fov_deg!r}")
+        f = width_px / (2.0 * math.tan(math.radians(fov_deg) / 2.0))
+        return cls(f, f, (width_px - 1) / 2.0, (height_px - 1) / 2.0, int(width_px), int(height_px))
+
+    @property
+    def K(self) -> np.ndarray:
+        """The 3x3 intrinsic matrix."""
+        return np.array([[self.fx_px, 0.0, self.cx_px], [0.0, self.fy_px, self.cy_px], [0.0, 0.0, 1.0]])
+
+    @property
+    def half_diagonal_fov_rad(self) -> float:
+        """Largest angle between the boresight and a ray through an image corner."""
+        corners = np.array([[0.0, 0.0], [self.width_px - 1.0, 0.0],
+                            [0.0, self.height_px - 1.0], [self.width_px - 1.0, self.height_px - 1.0]])
+        rays = np.column_stack([(corners[:, 0] - self.cx_px) / self.fx_px,
+                                (corners[:, 1] - self.cy_px) / self.fy_px, np.ones(4)])
+        return float(np.max(np.arccos(1.0 / np.linalg.norm(rays, axis=1))))
+
+    def to_dict(self) -> dict[str, float | int]:
+        """The ``camera.json`` mapping."""
+        return {name: getattr(self, name) for name in _FIELDS}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], source: str = "camera.json") -> "Camera":
+        """Build from a ``camera.json`` mapping; a missing or bad field raises :class:`InputError`."""
+        if not isinstance(data, Mapping):
+            raise InputError(f"{source}: expected a JSON object with {', '.join(_FIELDS)}")
+        values = {}
+        for name in _FIELDS:
+            if name not in data:
+                raise InputError(f"{source}: missing field '{name}'")
+            value = data[name]
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise InputError(f"{source}: field '{name}' value {value!r} is not a finite number")
+            values[name] = value
+        try:
+            return cls(**values)
+        except ValueError as exc:
+            raise InputError(f"{source}: {exc}") from None
+
+
+def world_to_camera(points_moon: np.ndarray, position_moon: np.ndarray, R_moon_from_cam: np.ndarray) -> np.ndarray:
+    """Moon-frame points (N, 3) -> camera-frame points (N, 3): ``R_moon_from_cam.T @ (X - r)``."""
+    points = np.asarray(points_moon, dtype=float)
+    return (points - np.asarray(position_moon, dtype=float)) @ np.asarray(R_moon_from_cam, dtype=float)
+
+
+def project_points(points_moon: np.ndarray, position_moon: np.ndarray, R_moon_from_cam: np.ndarray,
+                   camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """Project Moon-frame points (N, 3) to pixels.
+
+    Returns
+    -------
+    pixels : (N, 2) array of (column, row) pixel coordinates (NaN where depth <= 0).
+    depth_m : (N,) array, the camera-frame z of each point (negative: behind the camera).
+    """
+    cam = world_to_camera(points_moon, position_moon, R_moon_from_cam)
+    depth = cam[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        safe = np.where(depth > 0, depth, np.nan)
+        u = camera.fx_px * cam[..., 0] / safe + camera.cx_px
+        v = camera.fy_px * cam[..., 1] / safe + camera.cy_px
+    return np.stack([u, v], axis=-1), depth

@@ -1,0 +1,143 @@
+"""File helpers shared by every stage: atomic writes, hashes, manifests, Parquet tables.
+
+Every file a long run writes goes through :func:`atomic_write_bytes` (write to a temporary
+file in the same folder, then ``os.replace``), so an interrupted run never leaves a half-written
+file that a resumed run would trust.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+import os
+import subprocess
+import tempfile
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from stella import __version__
+from stella.errors import InputError
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically (temporary file in the same folder, then rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
+    """Write a text file atomically (UTF-8)."""
+    return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    if hasattr(value, "__dataclass_fields__"):
+        import dataclasses
+
+        return dataclasses.asdict(value)
+    raise TypeError(f"cannot serialise {type(value).__name__} to JSON")
+
+
+def atomic_write_json(path: str | os.PathLike, obj: Any) -> Path:
+    """Write ``obj`` as indented JSON, atomically; numpy scalars/arrays and dataclasses allowed."""
+    return atomic_write_text(path, json.dumps(obj, indent=2, default=_json_default) + "\n")
+
+
+def read_json(path: str | os.PathLike) -> Any:
+    """Read a JSON file, turning a missing or malformed file into :class:`InputError`."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: file not found")
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{path}: not valid JSON (line {exc.lineno}: {exc.msg})") from None
+
+
+def atomic_write_table(path: str | os.PathLike, table: pa.Table | Mapping[str, Any]) -> Path:
+    """Write a Parquet table atomically. ``table`` may be a mapping of column name to array."""
+    if not isinstance(table, pa.Table):
+        table = pa.table({name: np.asarray(col) if not isinstance(col, (list, pa.Array)) else col
+                          for name, col in table.items()})
+    sink = pa.BufferOutputStream()
+    pq.write_table(table, sink)
+    return atomic_write_bytes(path, sink.getvalue().to_pybytes())
+
+
+def read_table(path: str | os.PathLike, required: tuple[str, ...] = ()) -> pa.Table:
+    """Read a Parquet table and check that the ``required`` columns are present."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: file not found")
+    try:
+        table = pq.read_table(path)
+    except (pa.ArrowInvalid, OSError) as exc:
+        raise InputError(f"{path}: not a readable Parquet file ({exc})") from None
+    missing = [name for name in required if name not in table.column_names]
+    if missing:
+        raise InputError(f"{path}: missing column '{missing[0]}'")
+    return table
+
+
+def sha256_file(path: str | os.PathLike, chunk_size: int = 1 << 20) -> str:
+    """Hex SHA-256 of a file's bytes."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        while block := handle.read(chunk_size):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def git_commit() -> str | None:
+    """The git commit of the installed source tree, or ``None`` outside a checkout."""
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
+                             capture_output=True, text=True, timeout=5, check=False)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() or None
+
+
+def build_manifest(stage: str, config: Any = None, seeds: Mapping[str, int] | None = None,
+                   inputs: Mapping[str, str | os.PathLike] | None = None,
+                   counts: Mapping[str, Any] | None = None, **extra: Any) -> dict[str, Any]:
+    """Assemble the ``manifest.json`` content that every stage writes (CONVENTIONS.md)."""
+    input_hashes = {}
+    for name, path in (inputs or {}).items():
+        p = Path(path)
+        input_hashes[name] = {"path": str(p), "sha256": sha256_file(p) if p.is_file() else None}
+    manifest: dict[str, Any] = {
+        "stage": stage,
+        "created_utc": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "package_version": __version__,
+        "git_commit": git_commit(),
+        "config": config,
+        "seeds": dict(seeds or {}),
+        "inputs": input_hashes,
+        "counts": dict(counts or {}),
+    }
+    manifest.update(extra)
+    return manifest

@@ -1,0 +1,1 @@
+"""Training of the Mask R-CNN crater detector (MobileNetV2 backbone)."""
