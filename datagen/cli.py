@@ -1,0 +1,47 @@
+"""``datagen``: orbits, poses, renders and ground truth."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from stella.cli_support import make_main
+
+app = typer.Typer(help="Generate datasets: orbit poses, rendered images, ground-truth ellipses and masks.",
+                  no_args_is_help=True, add_completion=False)
+
+
+@app.callback()
+def _group() -> None:
+    """Dataset generation tools."""
+
+
+@app.command("orbit")
+def orbit_command(
+    config: Path = typer.Option(..., "--config", "-c", help="Orbit config (YAML), e.g. configs/cresent365.yaml."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder for poses.parquet, poses.csv, camera.json, "
+                                                      "poses.fli and manifest.json."),
+    overrides: Optional[List[str]] = typer.Option(None, "--set", help="Override a config value: --set orbit.e=0.001"),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+) -> None:
+    """Propagate a mapping orbit, point a forward-looking camera, keep the sunlit poses."""
+    from datagen.config import load_orbit_config
+    from datagen.orbit import run_orbit
+
+    resolved = load_orbit_config(config, overrides or ())
+    manifest = run_orbit(resolved, out, config_path=config, progress=progress)
+    counts = manifest["counts"]
+    per_orbit = counts["poses_per_orbit"]
+    dropped = ", ".join(f"{name} {n}" for name, n in counts["dropped"].items())
+    typer.echo(f"{counts['epochs_propagated']} epochs, {counts['kept']} kept ({dropped}); per orbit "
+               f"mean {per_orbit.get('mean', float('nan')):.2f}, median {per_orbit.get('median', float('nan')):g}, "
+               f"min {per_orbit.get('min', '-')}, max {per_orbit.get('max', '-')} over "
+               f"{per_orbit['orbits_complete']} complete orbits; wrote {out} in {manifest['runtime_s']:.1f} s")
+
+
+main = make_main(app)
+
+if __name__ == "__main__":
+    main()

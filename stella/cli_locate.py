@@ -1,0 +1,64 @@
+"""``stella locate``, ``stella simulate-detections``, ``stella make-priors``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from stella.config import load_config
+
+
+def register(app: typer.Typer) -> None:
+    """Add the STELLA-core commands to the ``stella`` app."""
+
+    @app.command("locate")
+    def locate_command(
+        detections: Path = typer.Option(..., help="detections.parquet (image_id, x_px, y_px, a_px, b_px, theta_rad, score)"),
+        priors: Path = typer.Option(..., help="priors.parquet (image_id, x_m..qz, sigma_pos_m, sigma_att_deg)"),
+        catalogue: Path = typer.Option(..., help="catalogue.parquet"),
+        camera: Path = typer.Option(..., help="camera.json"),
+        out: Path = typer.Option(..., help="estimates.parquet to write"),
+        workers: int = typer.Option(1, min=1, help="worker processes"),
+        min_inliers: List[int] = typer.Option([], "--min-inliers", help="also write method core-X rows (repeatable)"),
+        config: Optional[Path] = typer.Option(None, help="YAML with 'identify', 'pose' and 'min_axis_px' sections"),
+        set_: List[str] = typer.Option([], "--set", help="override a config value, e.g. identify.epsilon=15"),
+    ) -> None:
+        """Identify craters (PECAN) and estimate each image's pose (robust PnC)."""
+        from stella.locate import LocateConfig, locate_files
+
+        cfg = load_config(LocateConfig, config, set_)
+        counts = locate_files(detections, priors, catalogue, camera, out, cfg, min_inliers=min_inliers,
+                              workers=workers)
+        typer.echo(" ".join(f"{k}={v}" for k, v in counts.items()) + f" -> {out}")
+
+    @app.command("simulate-detections")
+    def simulate_command(
+        dataset: Path = typer.Option(..., help="dataset folder with gt_ellipses.parquet, poses.parquet and camera.json"),
+        out: Path = typer.Option(..., help="detections.parquet to write"),
+        noise_px: float = typer.Option(1.0, min=0.0, help="Gaussian noise on x, y, a, b (px)"),
+        outlier_fraction: float = typer.Option(0.2, min=0.0, max=0.99, help="fraction of detections that are spurious"),
+        miss_fraction: float = typer.Option(0.2, min=0.0, max=0.99, help="fraction of craters not detected"),
+        seed: int = typer.Option(0, help="random seed"),
+    ) -> None:
+        """Detections from the ground truth: noise, spurious and missed craters (paper's geometry-only setting)."""
+        from stella.datasets import simulate_dataset_detections
+        from stella.simulate import DetectionNoise
+
+        n = simulate_dataset_detections(dataset, out, DetectionNoise(noise_px, outlier_fraction, miss_fraction), seed)
+        typer.echo(f"{n} detections -> {out}")
+
+    @app.command("make-priors")
+    def priors_command(
+        dataset: Path = typer.Option(..., help="dataset folder (or poses.parquet) with the true poses"),
+        out: Path = typer.Option(..., help="priors.parquet to write"),
+        sigma_pos_m: float = typer.Option(11_000.0, min=0.0, help="half-width of the per-axis position box, m"),
+        sigma_att_deg: float = typer.Option(0.02, min=0.0, help="bound on each attitude-perturbation component, deg"),
+        seed: int = typer.Option(0, help="random seed"),
+    ) -> None:
+        """Priors drawn uniformly within the bounds around the true poses (paper section 5.1)."""
+        from stella.datasets import make_dataset_priors
+
+        n = make_dataset_priors(dataset, out, sigma_pos_m, sigma_att_deg, seed)
+        typer.echo(f"{n} priors -> {out}")

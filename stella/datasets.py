@@ -1,0 +1,118 @@
+"""Reading dataset folders (CONVENTIONS.md) for the navigation stages, and writing the
+geometry-only inputs: simulated detections and priors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from stella.errors import InputError
+from stella.geometry import Camera, matrix_to_quaternion, quaternion_to_matrix
+from stella.io import atomic_write_json, atomic_write_table, build_manifest, read_json, read_table
+from stella.simulate import DetectionNoise, draw_prior, simulate_detections
+
+POSE_COLUMNS = ("image_id", "x_m", "y_m", "z_m", "qw", "qx", "qy", "qz")
+GT_COLUMNS = ("image_id", "crater_id", "x_px", "y_px", "a_px", "b_px", "theta_rad")
+
+
+def _dataset_file(dataset: str | Path, name: str) -> Path:
+    dataset = Path(dataset)
+    if dataset.is_file() and dataset.name == name:
+        return dataset
+    if dataset.is_file():
+        return dataset.parent / name
+    if not dataset.is_dir():
+        raise InputError(f"{dataset}: dataset folder not found")
+    return dataset / name
+
+
+def read_poses(dataset: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """True poses of a dataset -> (image_id (N,), positions (N, 3), R_moon_from_cam (N, 3, 3))."""
+    path = _dataset_file(dataset, "poses.parquet")
+    table = read_table(path, POSE_COLUMNS)
+    cols = {}
+    for name in POSE_COLUMNS:
+        values = np.asarray(table.column(name).to_numpy(zero_copy_only=False), dtype=float)
+        bad = ~np.isfinite(values)
+        if bad.any():
+            row = int(np.flatnonzero(bad)[0])
+            raise InputError(f"{path}: column '{name}', row {row}: value {float(values[row])!r} is not finite")
+        cols[name] = values
+    q = np.column_stack([cols[k] for k in ("qw", "qx", "qy", "qz")])
+    return (cols["image_id"].astype(np.int64), np.column_stack([cols["x_m"], cols["y_m"], cols["z_m"]]),
+            quaternion_to_matrix(q))
+
+
+def read_dataset_camera(dataset: str | Path) -> Camera:
+    path = _dataset_file(dataset, "camera.json")
+    return Camera.from_dict(read_json(path), source=str(path))
+
+
+def read_gt_ellipses(dataset: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Ground-truth ellipses -> (image_id (M,), crater_id (M,), ellipses (M, 5))."""
+    path = _dataset_file(dataset, "gt_ellipses.parquet")
+    table = read_table(path, GT_COLUMNS)
+    image_id = np.asarray(table.column("image_id").to_numpy(zero_copy_only=False)).astype(np.int64)
+    crater_id = np.asarray(table.column("crater_id").to_numpy(zero_copy_only=False)).astype(np.int64)
+    ellipses = np.column_stack([np.asarray(table.column(c).to_numpy(zero_copy_only=False), dtype=float)
+                                for c in GT_COLUMNS[2:]])
+    return image_id, crater_id, ellipses
+
+
+def simulate_dataset_detections(dataset: str | Path, out: str | Path, noise: DetectionNoise, seed: int) -> int:
+    """Write ``detections.parquet`` for every image of a dataset from its ground truth.
+
+    Writes ``<out stem>.truth.parquet`` beside it, mapping each detection row to the crater it
+    came from (-1 for spurious), for evaluating identification. Returns the detection count.
+    """
+    image_ids, _, _ = read_poses(dataset)
+    camera = read_dataset_camera(dataset)
+    gt_image, gt_crater, gt = read_gt_ellipses(dataset)
+    rng = np.random.default_rng(seed)
+    order = np.argsort(gt_image, kind="stable")
+    gt_image, gt_crater, gt = gt_image[order], gt_crater[order], gt[order]
+    columns: dict[str, list] = {k: [] for k in ("image_id", "x_px", "y_px", "a_px", "b_px", "theta_rad", "score")}
+    truth: list[np.ndarray] = []
+    for image_id in np.sort(image_ids):
+        lo, hi = np.searchsorted(gt_image, [image_id, image_id + 1])
+        det, score, source = simulate_detections(gt[lo:hi], camera, noise, rng)
+        columns["image_id"].append(np.full(det.shape[0], image_id, dtype=np.int64))
+        for k, name in enumerate(("x_px", "y_px", "a_px", "b_px", "theta_rad")):
+            columns[name].append(det[:, k])
+        columns["score"].append(score)
+        truth.append(np.where(source >= 0, gt_crater[lo:hi][np.maximum(source, 0)] if hi > lo else -1, -1))
+    table = {k: np.concatenate(v) if v else np.zeros(0) for k, v in columns.items()}
+    table["image_id"] = table["image_id"].astype(np.int64)
+    out = Path(out)
+    atomic_write_table(out, table)
+    atomic_write_table(out.with_name(out.stem + ".truth.parquet"),
+                       {"image_id": table["image_id"], "crater_id": np.concatenate(truth).astype(np.int64)
+                        if truth else np.zeros(0, dtype=np.int64)})
+    atomic_write_json(out.with_name(out.stem + ".manifest.json"),
+                      build_manifest("stella simulate-detections", config=noise.__dict__, seeds={"seed": seed},
+                                     inputs={"gt_ellipses": _dataset_file(dataset, "gt_ellipses.parquet")},
+                                     counts={"images": int(image_ids.size), "detections": int(table["x_px"].size)}))
+    return int(table["x_px"].size)
+
+
+def make_dataset_priors(dataset: str | Path, out: str | Path, sigma_pos_m: float, sigma_att_deg: float,
+                        seed: int) -> int:
+    """Write ``priors.parquet``: each true pose perturbed uniformly within the bounds."""
+    image_ids, positions, rotations = read_poses(dataset)
+    rng = np.random.default_rng(seed)
+    priors = [draw_prior(p, R, sigma_pos_m, sigma_att_deg, rng) for p, R in zip(positions, rotations)]
+    pos = np.array([p.position_moon for p in priors]).reshape(-1, 3)
+    quat = matrix_to_quaternion(np.array([p.R_moon_from_cam for p in priors]).reshape(-1, 3, 3))
+    table = {"image_id": image_ids, "x_m": pos[:, 0], "y_m": pos[:, 1], "z_m": pos[:, 2],
+             "qw": quat[:, 0], "qx": quat[:, 1], "qy": quat[:, 2], "qz": quat[:, 3],
+             "sigma_pos_m": np.full(len(priors), float(sigma_pos_m)),
+             "sigma_att_deg": np.full(len(priors), float(sigma_att_deg))}
+    out = Path(out)
+    atomic_write_table(out, table)
+    atomic_write_json(out.with_name(out.stem + ".manifest.json"),
+                      build_manifest("stella make-priors", config={"sigma_pos_m": sigma_pos_m,
+                                                                    "sigma_att_deg": sigma_att_deg},
+                                     seeds={"seed": seed}, inputs={"poses": _dataset_file(dataset, "poses.parquet")},
+                                     counts={"priors": len(priors)}))
+    return len(priors)

@@ -1,0 +1,256 @@
+"""Crater-based pose estimation: robust Perspective-n-Crater (PnC) and the inlier safeguard.
+
+Paper section 4.1.3 (eq. pnc_masked) and DOMAIN.md section 7: minimise the Tukey biweight of the
+ellipse distance between detected and projected catalogued craters over the 6-DoF pose, inside
+the prior's bounds, by iteratively reweighted least squares (IRLS) with SciPy's L-BFGS-B.
+
+* Pose parameters ``x = [omega / delta, (r - r_prior) / gamma]``: ``R = R_prior exp([omega]x)``
+  (a perturbation in the camera frame), so the bounds are the unit box: each rotation-vector
+  component within +/- delta, each position component within +/- gamma (a per-axis box, as
+  the paper's section 5.1 draws its priors).
+* Each IRLS step minimises ``sum_i w_i f_i^2`` with Tukey weights ``w = (1 - (f / c)^2)^2``
+  (0 beyond ``c``) frozen; the fixed point minimises ``sum_i chi(f_i)``, the paper's objective.
+* Gradients: ``2 J^T W r`` with the residual Jacobian ``J`` from central differences, all 12
+  perturbed poses projected in one vectorised call (no Python loop over parameters).
+* Each IRLS step first takes a few bounded Gauss-Newton steps on the same weighted objective,
+  then runs L-BFGS-B from there; the translation/rotation coupling makes L-BFGS-B alone slow
+  (~80 iterations), and Gauss-Newton also polishes the minimum to machine precision.
+* The Tukey threshold ``c`` adapts to the residual scale (see :func:`_tukey_threshold`), capped
+  at the authors' ``c = 100``.
+* Safeguard (paper section 5.5): ``n_inliers`` counts matches with ``f <= c`` at the final
+  pose; STELLA-core-X keeps a pose only when ``n_inliers >= X``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from scipy.optimize import minimize
+
+from stella.geometry import Camera, axis_angle_to_matrix, dual_conic_to_ellipse, local_enu_frame, wrap_angle_difference
+from stella.types import CraterSet, PoseEstimate, PosePrior
+
+
+@dataclasses.dataclass(frozen=True)
+class PoseConfig:
+    """Parameters of the robust PnC."""
+
+    tukey_c: float = 100.0        # Tukey threshold alpha on the ellipse distance (authors' PnC value): the ceiling
+    adaptive_scale: float = 3.0   # c = clip(adaptive_scale * median(f), min_c, tukey_c); 0 keeps c = tukey_c
+    min_c: float = 1.0            # floor of the adaptive threshold, pixels
+    irls_iterations: int = 25     # at most; stops when the cost changes by <= irls_tolerance
+    irls_tolerance: float = 0.01
+    max_iterations: int = 500     # L-BFGS-B iterations per IRLS step
+    gauss_newton_steps: int = 5
+    min_matches: int = 3          # fewer identified craters: status pnc-failed
+    fd_step: float = 1e-4         # central-difference step in the unit-box parameters
+
+    def validate(self) -> None:
+        from stella.errors import ConfigError
+
+        if self.tukey_c <= 0:
+            raise ConfigError(f"field 'pose.tukey_c' value {self.tukey_c!r} must be positive")
+
+
+@dataclasses.dataclass(frozen=True)
+class _MatchedCraters:
+    """Per-crater quantities that do not depend on the pose, computed once per image."""
+
+    centres_moon: np.ndarray   # (n, 3)
+    east_north: np.ndarray     # (n, 3, 2) local East and North columns
+    dual_local: np.ndarray     # (n, 3, 3) dual rim conic in (East, North, 1)
+
+    @classmethod
+    def from_craters(cls, craters: CraterSet) -> "_MatchedCraters":
+        frames = local_enu_frame(craters.centres_moon)
+        c, s = np.cos(craters.theta_rad), np.sin(craters.theta_rad)
+        a2, b2 = craters.a_m ** 2, craters.b_m ** 2
+        dual = np.zeros((len(craters), 3, 3))
+        dual[:, 0, 0] = a2 * c * c + b2 * s * s
+        dual[:, 1, 1] = a2 * s * s + b2 * c * c
+        dual[:, 0, 1] = dual[:, 1, 0] = (a2 - b2) * s * c
+        dual[:, 2, 2] = -1.0
+        return cls(np.asarray(craters.centres_moon, dtype=float), frames[..., :2].copy(), dual)
+
+
+def project_matched(x: np.ndarray, craters: CraterSet | _MatchedCraters, prior: PosePrior,
+                    camera: Camera) -> np.ndarray:
+    """Project the craters for each pose in ``x`` (P, 6) (unit-box parameters) -> ellipses (P, n, 5).
+
+    Same projection as :func:`stella.geometry.project_craters` (dual conic ``H C* H^T``),
+    batched over poses.
+    """
+    geo = craters if isinstance(craters, _MatchedCraters) else _MatchedCraters.from_craters(craters)
+    x = np.atleast_2d(x)
+    delta = np.radians(prior.sigma_att_deg)
+    R = prior.R_moon_from_cam @ axis_angle_to_matrix(x[:, :3] * delta)  # (P, 3, 3)
+    r = prior.position_moon + x[:, 3:] * prior.sigma_pos_m  # (P, 3)
+    KT = camera.K @ np.swapaxes(R, -1, -2)  # (P, 3, 3)
+    # H = K T [E N (p - r)]: the E, N columns do not depend on r.
+    HEN = KT[:, None] @ geo.east_north[None]  # (P, n, 3, 2)
+    Hp = (geo.centres_moon[None] - r[:, None]) @ np.swapaxes(KT, -1, -2)  # (P, n, 3)
+    # H C* H^T with C* = [[S, 0], [0, -1]]: HEN S HEN^T - Hp Hp^T.
+    S = geo.dual_local[:, :2, :2]
+    dual = (HEN @ S[None]) @ np.swapaxes(HEN, -1, -2) - Hp[..., :, None] * Hp[..., None, :]
+    ellipses, _ = dual_conic_to_ellipse(dual)
+    return ellipses
+
+
+def ellipse_residuals(predicted: np.ndarray, detections: np.ndarray) -> np.ndarray:
+    """(..., n, 5) residuals whose norm is the paper's ellipse distance (angle wrapped mod pi)."""
+    res = predicted - detections
+    res[..., 4] = wrap_angle_difference(predicted[..., 4], detections[..., 4])
+    return res
+
+
+def tukey_weights(distance: np.ndarray, c: float) -> np.ndarray:
+    """Tukey biweight IRLS weights ``(1 - (f/c)^2)^2`` for ``|f| <= c``, else 0 (paper eq. tukey)."""
+    u = np.clip(np.abs(distance) / c, 0.0, 1.0)
+    return (1.0 - u * u) ** 2
+
+
+def tukey_loss(distance: np.ndarray, c: float) -> np.ndarray:
+    """Tukey biweight ``chi(f) = c^2/6 (1 - (1 - (f/c)^2)^3)``, saturating at ``c^2 / 6``."""
+    u = np.clip(np.abs(distance) / c, 0.0, 1.0)
+    return c * c / 6.0 * (1.0 - (1.0 - u * u) ** 3)
+
+
+def _residuals_and_jacobian(x: np.ndarray, detections: np.ndarray, craters: _MatchedCraters, prior: PosePrior,
+                            camera: Camera, step: float) -> tuple[np.ndarray, np.ndarray]:
+    """Residual vector (5n,) at ``x`` and its Jacobian (5n, 6) by vectorised central differences."""
+    poses = np.repeat(x[None, :], 13, axis=0)
+    for k in range(6):
+        poses[1 + 2 * k, k] += step
+        poses[2 + 2 * k, k] -= step
+    predicted = project_matched(poses, craters, prior, camera)
+    res = ellipse_residuals(predicted, detections[None])  # (13, n, 5)
+    r0 = res[0].reshape(-1)
+    plus = res[1::2].reshape(6, -1)
+    minus = res[2::2].reshape(6, -1)
+    diff = plus - minus
+    # Keep the angle difference continuous across the wrap.
+    n = detections.shape[0]
+    angle = diff.reshape(6, n, 5)[..., 4]
+    angle[:] = wrap_angle_difference(angle, 0.0)
+    J = (diff / (2.0 * step)).T
+    return r0, J
+
+
+def estimate_pose(detections: np.ndarray, craters: CraterSet, prior: PosePrior, camera: Camera,
+                  initial_position_moon: np.ndarray | None = None,
+                  config: PoseConfig = PoseConfig()) -> PoseEstimate:
+    """Robust PnC for one image from matched detections.
+
+    Parameters
+    ----------
+    detections : (n, 5) detected ellipses, row i matched to ``craters`` row i.
+    craters : the n matched catalogued craters.
+    prior : prior pose and bounds.
+    camera : intrinsics.
+    initial_position_moon : start position (the CID estimate); used only if inside the box.
+
+    Returns
+    -------
+    PoseEstimate with ``status`` ``ok`` or ``pnc-failed``; ``residuals`` are the final
+    ellipse distances and ``n_inliers`` those within ``config.tukey_c``.
+    """
+    n = detections.shape[0]
+    if n < config.min_matches:
+        return PoseEstimate("pnc-failed", np.full(3, np.nan), np.full((3, 3), np.nan), n_matches=n)
+    craters = _MatchedCraters.from_craters(craters)
+    x0 = np.zeros(6)
+    if initial_position_moon is not None and np.all(np.isfinite(initial_position_moon)):
+        offset = (np.asarray(initial_position_moon) - prior.position_moon) / prior.sigma_pos_m
+        if np.all(np.abs(offset) <= 1.0):
+            x0[3:] = offset
+    bounds = [(-1.0, 1.0)] * 6
+    step = config.fd_step
+
+    def distances(x: np.ndarray) -> np.ndarray:
+        res = ellipse_residuals(project_matched(x, craters, prior, camera)[0], detections)
+        return np.sqrt(np.sum(res * res, axis=-1))
+
+    x = x0
+    f = distances(x)
+    if not np.all(np.isfinite(f)):
+        return PoseEstimate("pnc-failed", np.full(3, np.nan), np.full((3, 3), np.nan), n_matches=n)
+    weights = np.ones(n)  # IRLS starts from W = I
+    previous_cost = np.inf
+    for _ in range(config.irls_iterations):
+        w5 = np.repeat(weights, 5)
+
+        norm = 1.0 / max(float(weights.sum()), 1e-12)  # mean weighted squared distance: O(px^2)
+
+        def objective(z: np.ndarray) -> tuple[float, np.ndarray]:
+            r, J = _residuals_and_jacobian(z, detections, craters, prior, camera, step)
+            if not np.all(np.isfinite(r)):
+                return 1e30, np.zeros(6)
+            wr = w5 * r
+            return norm * float(r @ wr), 2.0 * norm * (J.T @ wr)
+
+        # Bounded Gauss-Newton steps first: the pose problem couples translation and rotation
+        # strongly (L-BFGS-B alone needs ~80 iterations); L-BFGS-B then finishes from there.
+        x = _gauss_newton_polish(x, weights, detections, craters, prior, camera, config)
+        result = minimize(objective, x, jac=True, method="L-BFGS-B", bounds=bounds,
+                          options={"maxiter": config.max_iterations, "ftol": 1e-12, "gtol": 1e-9, "maxls": 40})
+        candidate = np.clip(result.x, -1.0, 1.0)
+        if objective(candidate)[0] <= objective(x)[0]:  # a failed line search must not lose ground
+            x = candidate
+        f = distances(x)
+        if not np.all(np.isfinite(f)):
+            return PoseEstimate("pnc-failed", np.full(3, np.nan), np.full((3, 3), np.nan), n_matches=n)
+        c = _tukey_threshold(f, config)
+        cost = float(np.sum(tukey_loss(f, c)))
+        weights = tukey_weights(f, c)
+        if np.count_nonzero(weights) < config.min_matches:
+            return PoseEstimate("pnc-failed", np.full(3, np.nan), np.full((3, 3), np.nan), n_matches=n)
+        if abs(previous_cost - cost) <= config.irls_tolerance:
+            break
+        previous_cost = cost
+    x = _gauss_newton_polish(x, weights, detections, craters, prior, camera, config)
+    f = distances(x)
+    R = prior.R_moon_from_cam @ axis_angle_to_matrix(x[:3] * np.radians(prior.sigma_att_deg))
+    r = prior.position_moon + x[3:] * prior.sigma_pos_m
+    c = _tukey_threshold(f, config)
+    return PoseEstimate("ok", r, R, n_matches=n, n_inliers=int(np.sum(f <= c)), residuals=f)
+
+
+def _tukey_threshold(distances: np.ndarray, config: PoseConfig) -> float:
+    """The Tukey threshold for the current residuals.
+
+    With ``adaptive_scale > 0`` the threshold follows the residual scale: ``adaptive_scale``
+    times the median ellipse distance (for Gaussian pixel noise sigma the median of the
+    5-parameter distance is about 2.1 sigma, so the default 3 keeps residuals up to ~6 sigma),
+    never above ``tukey_c`` nor below ``min_c``. A wrong correspondence that CID accepted at
+    epsilon = 20 px but that sits 10 px off the fitted pose is then rejected, where the fixed
+    c = 100 of the authors' code would keep it at almost full weight.
+    """
+    if config.adaptive_scale <= 0:
+        return config.tukey_c
+    return float(np.clip(config.adaptive_scale * np.median(distances), config.min_c, config.tukey_c))
+
+
+def _gauss_newton_polish(x: np.ndarray, weights: np.ndarray, detections: np.ndarray, craters: _MatchedCraters,
+                         prior: PosePrior, camera: Camera, config: PoseConfig) -> np.ndarray:
+    """Bounded Gauss-Newton steps on ``sum w f^2`` (weights frozen); a step is kept only if it lowers the cost."""
+    w5 = np.repeat(weights, 5)
+    r, J = _residuals_and_jacobian(x, detections, craters, prior, camera, config.fd_step)
+    cost = float(r @ (w5 * r))
+    for _ in range(config.gauss_newton_steps):
+        free = ~(((x <= -1.0) & (J.T @ (w5 * r) > 0)) | ((x >= 1.0) & (J.T @ (w5 * r) < 0)))
+        if not np.any(free):
+            break
+        Jf = J[:, free] * np.sqrt(w5)[:, None]
+        step_free, *_ = np.linalg.lstsq(Jf, -np.sqrt(w5) * r, rcond=None)
+        candidate = x.copy()
+        candidate[free] += step_free
+        candidate = np.clip(candidate, -1.0, 1.0)
+        r_new, J_new = _residuals_and_jacobian(candidate, detections, craters, prior, camera, config.fd_step)
+        if not np.all(np.isfinite(r_new)):
+            break
+        new_cost = float(r_new @ (w5 * r_new))
+        if new_cost > cost:
+            break
+        x, r, J, cost = candidate, r_new, J_new, new_cost
+    return x

@@ -1,0 +1,85 @@
+"""Typed objects passed between the pipeline stages (frozen dataclasses of numpy arrays)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from stella.geometry import local_enu_frame
+
+
+@dataclasses.dataclass(frozen=True)
+class CraterSet:
+    """Catalogued craters (a whole catalogue or a visibility sub-catalogue).
+
+    Attributes
+    ----------
+    crater_id : (J,) int64 catalogue identifiers.
+    centres_moon : (J, 3) rim centres, m, Moon-fixed frame.
+    a_m, b_m : (J,) rim semi-axes, m (a >= b).
+    theta_rad : (J,) orientation of the semi-major axis from local East towards North.
+    """
+
+    crater_id: np.ndarray
+    centres_moon: np.ndarray
+    a_m: np.ndarray
+    b_m: np.ndarray
+    theta_rad: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.crater_id.shape[0])
+
+    def subset(self, index: np.ndarray) -> "CraterSet":
+        """The craters at ``index`` (integer indices or a boolean mask)."""
+        return CraterSet(self.crater_id[index], self.centres_moon[index], self.a_m[index], self.b_m[index],
+                         self.theta_rad[index])
+
+    @property
+    def up(self) -> np.ndarray:
+        """(J, 3) local Up (unit radial) at each centre."""
+        return local_enu_frame(self.centres_moon)[..., 2]
+
+
+@dataclasses.dataclass(frozen=True)
+class PosePrior:
+    """A coarse pose and its uncertainty (paper section 4.1.2: radio ranging and star tracker).
+
+    ``sigma_pos_m`` is the half-width of a per-axis box around ``position_moon``;
+    ``sigma_att_deg`` bounds each component of the attitude perturbation (rotation vector).
+    """
+
+    position_moon: np.ndarray
+    R_moon_from_cam: np.ndarray
+    sigma_pos_m: float = 11_000.0
+    sigma_att_deg: float = 0.02
+
+
+@dataclasses.dataclass(frozen=True)
+class PoseEstimate:
+    """Result of one image: a pose, or a status saying why there is none.
+
+    ``status`` is ``ok`` or one of ``no-detections``, ``no-candidates``, ``cid-failed``,
+    ``pnc-failed``. ``matches`` holds (detection index, crater index into the sub-catalogue)
+    pairs used by the pose; ``residuals`` the final ellipse distance of each match.
+    """
+
+    status: str
+    position_moon: np.ndarray
+    R_moon_from_cam: np.ndarray
+    n_matches: int = 0
+    n_inliers: int = 0
+    matches: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 2), dtype=np.int64))
+    residuals: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
+    matched_crater_id: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    runtime_s: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+
+def failed_estimate(status: str, runtime_s: float = 0.0, n_matches: int = 0) -> PoseEstimate:
+    """A :class:`PoseEstimate` without a pose (NaN position and attitude)."""
+    return PoseEstimate(status=status, position_moon=np.full(3, np.nan), R_moon_from_cam=np.full((3, 3), np.nan),
+                        n_matches=n_matches, runtime_s=runtime_s)
