@@ -15,4 +15,47 @@ def _group() -> None:
     """STELLA pipeline tools."""
 
 
+@app.command("od")
+def od_command(
+    estimates: str = typer.Option(..., "--estimates", help="estimates.parquet of `stella locate` (the fixes)."),
+    epochs: str = typer.Option(..., "--epochs", help="Any table with image_id and et_s (e.g. poses.parquet); "
+                                                   "other columns are ignored."),
+    out: str = typer.Option("od.parquet", "--out", help="Output table (methods od and core-od-gated); "
+                                                        "a .json sidecar with the orbit and manifest goes next to it."),
+    method: str = typer.Option("core-6", "--method", help="Which estimates method supplies the fixes."),
+    config: str = typer.Option(None, "--config", help="YAML file with ODConfig fields."),
+    overrides: list[str] = typer.Option(None, "--set", help="Override a config field, e.g. --set fit.loss=huber."),
+    window_days: float = typer.Option(None, "--window-days", help="Fit one arc per window of this many days."),
+    propagator: str = typer.Option(None, "--propagator", help="two-body (default) or j2."),
+    loss: str = typer.Option(None, "--loss", help="tukey (default), huber, or mean-distance (the paper's L-BFGS-B)."),
+    gate_k: float = typer.Option(None, "--gate-k", help="Keep a core fix within this many sigma of the OD."),
+    meta_kernel: str = typer.Option(None, "--meta-kernel", help="SPICE meta-kernel replacing the embedded default."),
+    moon_frame: str = typer.Option("IAU_MOON", "--moon-frame", help="MOON_FIXED frame of the fixes (IAU_MOON, MOON_ME)."),
+) -> None:
+    """Orbit determination from the per-image fixes (STELLA-OD), propagated to every epoch."""
+    import numpy as np
+
+    from stella.config import load_config
+    from stella.od.api import ODConfig
+    from stella.od.tables import run_od_files
+
+    flags = [f"window_days={window_days}"] if window_days is not None else []
+    flags += [f"propagator={propagator}"] if propagator is not None else []
+    flags += [f"fit.loss={loss}"] if loss is not None else []
+    flags += [f"gate_k={gate_k}"] if gate_k is not None else []
+    od_config = load_config(ODConfig, config, list(overrides or []) + flags)
+    result, table_path, sidecar = run_od_files(estimates, epochs, out, method=method, config=od_config,
+                                               meta_kernel=meta_kernel, moon_frame=moon_frame)
+    typer.echo(f"od: {result.et_s.size} epochs from {result.fix_residual_m.size} fixes "
+               f"({int(result.fix_is_outlier.sum())} outliers, {int(result.fix_gate_keep.sum())} kept by the gate), "
+               f"median sigma {float(np.nanmedian(result.sigma_pos_m)):.2f} m, {result.message}, "
+               f"{result.runtime_s:.2f} s -> {table_path}, {sidecar}")
+    if not result:
+        raise typer.Exit(code=1)
+
+
+from stella.cli_locate import register as _register_locate  # noqa: E402
+
+_register_locate(app)
+
 main = make_main(app)

@@ -1,0 +1,243 @@
+"""``determine_orbit``: STELLA-OD, one orbit (or one per window) fitted to the per-image fixes.
+
+Paper section 4.2 (STELLA-OD) and 5.6 (OD-gated core). Steps:
+
+1. rotate each Moon-fixed fix into ORBIT_INERTIAL at its own epoch (``inertial_from_moon``);
+2. initial orbit: consensus of Gibbs / Herrick-Gibbs triplets and the circular solution
+   (``stella.od.gibbs.initial_orbit``), or the previous window's orbit;
+3. batch fit with continuation over growing time windows (``stella.od.fit.fit_arc``);
+4. propagate to every output epoch with the 1-sigma position uncertainty from the covariance,
+   rotate back to MOON_FIXED;
+5. gate the fixes against the prediction (``stella.od.gating``).
+
+With ``window_days`` the timeline is cut into windows of that length; each is fitted on its own
+fixes plus an overlap on both sides, and predicts only its own epochs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Literal
+
+import numpy as np
+
+from stella.errors import ConfigError
+from stella.od.fit import ArcFit, FitSettings, fit_arc, position_covariance
+from stella.od.frames import RotationProvider, inertial_to_moon, moon_to_inertial
+from stella.od.gating import gate_fixes
+from stella.od.gibbs import InitialOrbit, initial_orbit
+from stella.od.propagators import MOON_J2, MOON_J2_RADIUS_M, J2Propagator, TwoBodyPropagator
+
+_DAY_S = 86400.0
+
+
+@dataclasses.dataclass(frozen=True)
+class ODConfig:
+    """Configuration of :func:`determine_orbit` (YAML section of ``stella od --config``)."""
+
+    fit: FitSettings = FitSettings()
+    propagator: Literal["two-body", "j2"] = "two-body"
+    j2: float = MOON_J2
+    j2_radius_m: float = MOON_J2_RADIUS_M
+    window_days: float | None = None
+    window_overlap_fraction: float = 0.25
+    gate_k: float = 4.0
+    min_fixes: int = 6
+
+    def validate(self) -> None:
+        """Range checks naming the field."""
+        self.fit.validate()
+        if self.propagator not in ("two-body", "j2"):
+            raise ConfigError(f"field 'propagator' value {self.propagator!r} is not one of 'two-body', 'j2'")
+        if self.window_days is not None and not self.window_days > 0:
+            raise ConfigError(f"field 'window_days' value {self.window_days!r} must be positive")
+        if not 0 <= self.window_overlap_fraction <= 2:
+            raise ConfigError(f"field 'window_overlap_fraction' value {self.window_overlap_fraction!r} must lie in [0, 2]")
+        if not self.gate_k > 0:
+            raise ConfigError(f"field 'gate_k' value {self.gate_k!r} must be positive")
+        if self.min_fixes < 3:
+            raise ConfigError(f"field 'min_fixes' value {self.min_fixes!r} must be at least 3")
+
+
+@dataclasses.dataclass(frozen=True)
+class OrbitDetermination:
+    """Result of :func:`determine_orbit`; falsy when a fit did not converge (``message`` says why).
+
+    Per output epoch (K,): ``et_s``, ``position_moon`` (K, 3) MOON_FIXED m (the inertial position
+    when no rotation was given), ``position_inertial`` / ``velocity_inertial`` (K, 3) in
+    ORBIT_INERTIAL, ``sigma_pos_m`` = sqrt(trace) of the 3x3 position covariance (the expected
+    RMS of the 3-D error), ``window_index``.
+    Per fix (N,), in the order given: ``fix_residual_m`` |fix - OD|, ``fix_is_outlier``,
+    ``fix_gate_distance`` (Mahalanobis, see ``stella.od.gating``), ``fix_gate_keep``.
+    Per window: ``arcs`` (ArcFit: state, covariance, sigma_fix_m, stages), ``initial`` and
+    ``windows_et_s`` (start, end) of the epochs each window predicts.
+    """
+
+    et_s: np.ndarray
+    position_moon: np.ndarray
+    position_inertial: np.ndarray
+    velocity_inertial: np.ndarray
+    sigma_pos_m: np.ndarray
+    window_index: np.ndarray
+    fix_residual_m: np.ndarray
+    fix_is_outlier: np.ndarray
+    fix_gate_distance: np.ndarray
+    fix_gate_keep: np.ndarray
+    arcs: tuple[ArcFit, ...]
+    initial: tuple[InitialOrbit, ...]
+    windows_et_s: tuple[tuple[float, float], ...]
+    mu_m3_s2: float
+    propagator: str
+    converged: bool
+    message: str
+    runtime_s: float
+
+    def __bool__(self) -> bool:
+        return bool(self.converged)
+
+
+def _make_propagator(config: ODConfig, mu: float) -> TwoBodyPropagator | J2Propagator:
+    if config.propagator == "j2":
+        return J2Propagator(mu, j2=config.j2, radius_m=config.j2_radius_m)
+    return TwoBodyPropagator(mu)
+
+
+def _window_edges(t_start: float, t_end: float, window_days: float | None) -> np.ndarray:
+    if window_days is None:
+        return np.array([t_start, t_end])
+    length = window_days * _DAY_S
+    count = max(1, int(np.ceil((t_end - t_start) / length - 1e-9)))
+    return t_start + length * np.arange(count + 1) if count > 1 else np.array([t_start, t_end])
+
+
+def determine_orbit(fix_et_s: np.ndarray, fix_positions_moon: np.ndarray, output_et_s: np.ndarray,
+                    mu_m3_s2: float, config: ODConfig = ODConfig(),
+                    inertial_from_moon: RotationProvider | None = None) -> OrbitDetermination:
+    """Fit the orbit to the fixes and predict it, with its uncertainty, at every output epoch.
+
+    Parameters
+    ----------
+    fix_et_s : (N,) epochs of the fixes, TDB seconds past J2000.
+    fix_positions_moon : (N, 3) fixed positions in MOON_FIXED, m (or inertial when
+        ``inertial_from_moon`` is None).
+    output_et_s : (K,) epochs to predict (normally every image, with or without a fix).
+    mu_m3_s2 : GM of the Moon (from the same SPICE kernels as the frames).
+    config : :class:`ODConfig`.
+    inertial_from_moon : callable ``et_s (K,) -> R_inertial_from_moon (K, 3, 3)``
+        (``stella.od.frames.spice_frames``); None: the inputs are already inertial.
+
+    Returns
+    -------
+    OrbitDetermination
+    """
+    started = time.perf_counter()
+    config.validate()
+    t_fix = np.asarray(fix_et_s, float).reshape(-1)
+    r_fix_moon = np.asarray(fix_positions_moon, float).reshape(-1, 3)
+    t_out = np.asarray(output_et_s, float).reshape(-1)
+    if t_fix.size != r_fix_moon.shape[0]:
+        raise ValueError(f"{t_fix.size} fix epochs but {r_fix_moon.shape[0]} fix positions")
+    if not (np.all(np.isfinite(t_fix)) and np.all(np.isfinite(r_fix_moon)) and np.all(np.isfinite(t_out))):
+        raise ValueError("fix epochs, fix positions and output epochs must be finite")
+    if t_fix.size < config.min_fixes:
+        raise ValueError(f"OD needs at least {config.min_fixes} fixes, got {t_fix.size}")
+    if not mu_m3_s2 > 0:
+        raise ValueError(f"mu_m3_s2 must be positive, got {mu_m3_s2!r}")
+
+    if inertial_from_moon is None:
+        R_fix = R_out = None
+        r_fix = r_fix_moon
+    else:
+        R_fix = np.asarray(inertial_from_moon(t_fix), float)
+        R_out = np.asarray(inertial_from_moon(t_out), float)
+        r_fix = moon_to_inertial(r_fix_moon, R_fix)
+
+    propagator = _make_propagator(config, mu_m3_s2)
+    t_lo = float(min(t_fix.min(), t_out.min()))
+    t_hi = float(max(t_fix.max(), t_out.max()))
+    edges = _window_edges(t_lo, t_hi, config.window_days)
+    n_windows = len(edges) - 1
+    min_window = max(config.min_fixes, config.fit.min_window_fixes)
+
+    K, N = t_out.size, t_fix.size
+    pos = np.full((K, 3), np.nan)
+    vel = np.full((K, 3), np.nan)
+    cov_out = np.full((K, 3, 3), np.nan)
+    window_out = np.full(K, -1, dtype=np.int64)
+    fix_window = np.full(N, -1, dtype=np.int64)
+    residual_vec = np.full((N, 3), np.nan)
+    cov_fix = np.full((N, 3, 3), np.nan)
+    outlier = np.zeros(N, bool)
+    sigma_fix = np.full(N, np.nan)
+    arcs: list[ArcFit] = []
+    initials: list[InitialOrbit] = []
+    windows: list[tuple[float, float]] = []
+    messages: list[str] = []
+    previous: ArcFit | None = None
+    for w in range(n_windows):
+        start, end = float(edges[w]), float(edges[w + 1])
+        last = w == n_windows - 1
+        own_out = (t_out >= start) & ((t_out < end) | last)
+        own_fix = (t_fix >= start) & ((t_fix < end) | last)
+        margin = config.window_overlap_fraction * (end - start) if n_windows > 1 else 0.0
+        lo, hi = start - margin, end + margin
+        used = (t_fix >= lo) & (t_fix <= hi)
+        while used.sum() < min_window and (lo > t_lo or hi < t_hi):  # too few fixes: widen
+            lo, hi = lo - 0.25 * (end - start), hi + 0.25 * (end - start)
+            used = (t_fix >= lo) & (t_fix <= hi)
+        if used.sum() < config.min_fixes:
+            raise ValueError(f"window {w} ({start:.0f} .. {end:.0f} s) has only {used.sum()} fixes")
+        t_used, r_used = t_fix[used], r_fix[used]
+        reference = float(np.median(t_used))
+        guesses = ()
+        if previous is not None:
+            r_ref, v_ref = propagator.propagate(previous.state, np.array([reference - previous.reference_s]))
+            guesses = (np.concatenate([r_ref[0], v_ref[0]]),)
+        initial = initial_orbit(t_used, r_used, reference, mu_m3_s2, config.fit.initial_window_s / 2.0, guesses)
+        if initial is None:
+            raise ValueError(f"window {w}: no elliptic initial orbit from the fixes (are they positions of one orbit?)")
+        if isinstance(propagator, J2Propagator):
+            # Continuation with the cheap two-body model, then one J2 stage over the whole arc:
+            # over days the two models differ by kilometres, well inside the fit's basin.
+            kepler = fit_arc(TwoBodyPropagator(mu_m3_s2), t_used, r_used, reference, initial.state, config.fit)
+            single_stage = dataclasses.replace(config.fit, initial_window_s=4.0 * (t_hi - t_lo) + 1.0)
+            arc = fit_arc(propagator, t_used, r_used, reference, kepler.state, single_stage)
+        else:
+            arc = fit_arc(propagator, t_used, r_used, reference, initial.state, config.fit)
+        if not arc.converged:
+            messages.append(f"window {w}: fit did not converge in {config.fit.max_iterations} iterations")
+        # Predict this window's epochs (and its own fixes) with their covariance.
+        r_pred, jac = propagator.positions_and_jacobian(arc.state, t_out[own_out] - reference)
+        _, v_pred = propagator.propagate(arc.state, t_out[own_out] - reference)
+        pos[own_out], vel[own_out] = r_pred, v_pred
+        cov_out[own_out] = position_covariance(jac, arc.covariance)
+        window_out[own_out] = w
+        r_fix_pred, jac_fix = propagator.positions_and_jacobian(arc.state, t_fix[own_fix] - reference)
+        residual_vec[own_fix] = r_fix[own_fix] - r_fix_pred
+        cov_fix[own_fix] = position_covariance(jac_fix, arc.covariance)
+        sigma_fix[own_fix] = arc.sigma_fix_m
+        outlier[own_fix] = np.linalg.norm(residual_vec[own_fix], axis=1) > config.fit.outlier_threshold * arc.sigma_fix_m
+        fix_window[own_fix] = w
+        arcs.append(arc)
+        initials.append(initial)
+        windows.append((start, end))
+        previous = arc
+
+    gate_distance = np.full(N, np.nan)
+    gate_keep = np.zeros(N, bool)
+    for w in range(n_windows):
+        sel = fix_window == w
+        if sel.any():
+            gate_distance[sel], gate_keep[sel] = gate_fixes(residual_vec[sel], cov_fix[sel], arcs[w].sigma_fix_m,
+                                                            config.gate_k)
+    position_moon = pos if R_out is None else inertial_to_moon(pos, R_out)
+    sigma_pos = np.sqrt(np.maximum(np.trace(cov_out, axis1=1, axis2=2), 0.0))
+    converged = not messages
+    return OrbitDetermination(
+        et_s=t_out, position_moon=position_moon, position_inertial=pos, velocity_inertial=vel,
+        sigma_pos_m=sigma_pos, window_index=window_out, fix_residual_m=np.linalg.norm(residual_vec, axis=1),
+        fix_is_outlier=outlier, fix_gate_distance=gate_distance, fix_gate_keep=gate_keep,
+        arcs=tuple(arcs), initial=tuple(initials), windows_et_s=tuple(windows), mu_m3_s2=float(mu_m3_s2),
+        propagator=propagator.name, converged=converged, message="; ".join(messages) or "converged",
+        runtime_s=time.perf_counter() - started)

@@ -1,0 +1,55 @@
+"""MOON_FIXED <-> ORBIT_INERTIAL for the OD: the thin layer over ``datagen.spice``.
+
+A Keplerian orbit holds in an inertial frame, the fixes are Moon-fixed: every fix is rotated at its
+own epoch with ``R_inertial_from_moon(t)`` (``SpicePool.orbit_inertial_from_moon_fixed``: the
+Moon-fixed axes frozen at the reference epoch, CONVENTIONS.md), and every OD position back with
+its transpose. The OD core only sees a callable ``et_s (K,) -> (K, 3, 3)``, so it has no SPICE in it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+from typing import Any, Callable, Iterator
+
+import numpy as np
+
+RotationProvider = Callable[[np.ndarray], np.ndarray]
+
+
+def moon_to_inertial(positions_moon: np.ndarray, R_inertial_from_moon: np.ndarray) -> np.ndarray:
+    """``r_inertial = R_inertial_from_moon @ r_moon``, (K, 3) with (K, 3, 3) -> (K, 3)."""
+    return np.einsum("kij,kj->ki", R_inertial_from_moon, positions_moon)
+
+
+def inertial_to_moon(positions_inertial: np.ndarray, R_inertial_from_moon: np.ndarray) -> np.ndarray:
+    """``r_moon = R_inertial_from_moon^T @ r_inertial``, (K, 3) with (K, 3, 3) -> (K, 3)."""
+    return np.einsum("kji,kj->ki", R_inertial_from_moon, positions_inertial)
+
+
+@dataclasses.dataclass(frozen=True)
+class SpiceFrames:
+    """What the OD needs from SPICE: the rotation provider, the Moon's GM and the manifest entry."""
+
+    inertial_from_moon: RotationProvider
+    moon_gm_m3_s2: float
+    reference_et_s: float
+    manifest: dict[str, Any]
+
+
+@contextlib.contextmanager
+def spice_frames(reference_et_s: float, meta_kernel: str | None = None,
+                 moon_frame: str = "IAU_MOON") -> Iterator[SpiceFrames]:
+    """Open a SPICE kernel pool (``datagen.spice.kernel_pool``) for the OD; valid inside the block.
+
+    ``reference_et_s`` fixes ORBIT_INERTIAL (the mission start: the first epoch of the epochs file).
+    """
+    from datagen.spice import kernel_pool  # the project's only SPICE module
+
+    with kernel_pool(meta_kernel=meta_kernel, moon_frame=moon_frame) as pool:
+        def provider(et_s: np.ndarray) -> np.ndarray:
+            return pool.orbit_inertial_from_moon_fixed(np.asarray(et_s, float), float(reference_et_s))
+
+        manifest = pool.manifest_entry()
+        manifest["orbit_inertial_reference_et_s"] = float(reference_et_s)
+        yield SpiceFrames(provider, float(pool.moon_gm_m3_s2), float(reference_et_s), manifest)
