@@ -41,6 +41,10 @@ def orbit_command(
                f"{per_orbit['orbits_complete']} complete orbits; wrote {out} in {manifest['runtime_s']:.1f} s")
 
 
+from datagen import cli_images  # noqa: E402
+
+cli_images.register(app)
+
 main = make_main(app)
 
 if __name__ == "__main__":

@@ -15,6 +15,18 @@ What keeps it fast (the paper's STELLA-core spends 72-125 s per image):
 * hypotheses outside the position box are dropped before scoring;
 * scoring uses a k-d tree over the predicted centres (the ellipse distance is never smaller
   than the centre distance), so it is linear in the number of detections.
+
+Two additions to the paper's procedure keep crowded or low-resolution images from being
+identified wrongly:
+
+* ``epsilon`` is the paper's 20 px for its 886.81 px focal length and scales with the focal
+  length (pose errors move images in proportion to f);
+* chance matches are discounted: a hypothesis is accepted when the matches it gains over the
+  count obtained with the detections mirrored (x, y and both: the same sizes and density with
+  the geometry destroyed) exceed ``match_ratio`` of the detections that chance leaves
+  unmatched. With no chance matches this is exactly the paper's criterion; in a crowded field
+  of small craters, where any position matches most detections within 20 px, it refuses the
+  wrong position instead of accepting it.
 """
 
 from __future__ import annotations
@@ -32,7 +44,8 @@ from stella.types import CraterSet, PosePrior
 class IdentifyConfig:
     """Parameters of the crater identification."""
 
-    epsilon: float = 20.0            # match threshold on the ellipse distance (PECAN, paper eq. 11)
+    epsilon: float = 20.0            # match threshold on the ellipse distance (PECAN, paper eq. 11) ...
+    epsilon_focal_px: float = 886.81  # ... for this focal length (the paper's camera); scaled by f / this (0: off)
     match_ratio: float = 0.6         # early termination: > this fraction of detections matched
     size_ratio_tolerance: float = 0.45  # candidate if |a_pred / a_det - 1| <= this (box-induced scale change + noise)
     centre_margin_px: float = 15.0   # added to the box-induced image displacement when pairing
@@ -66,9 +79,41 @@ class Identification:
     distances: np.ndarray
     n_hypotheses: int
 
+    chance_matches: float = 0.0
+
     @property
     def n_matches(self) -> int:
         return int(self.matches.shape[0])
+
+
+def effective_epsilon(config: IdentifyConfig, camera: Camera) -> float:
+    """The match threshold for this camera: ``epsilon * f / epsilon_focal_px`` (or ``epsilon``)."""
+    if config.epsilon_focal_px <= 0:
+        return config.epsilon
+    return config.epsilon * max(camera.fx_px, camera.fy_px) / config.epsilon_focal_px
+
+
+def mirrored_detections(detections: np.ndarray, camera: Camera) -> list[np.ndarray]:
+    """The detections mirrored about the image's vertical and horizontal centre lines, and both."""
+    out = []
+    for flip_x, flip_y in ((True, False), (False, True), (True, True)):
+        d = detections.copy()
+        if flip_x:
+            d[:, 0] = camera.width_px - 1.0 - d[:, 0]
+        if flip_y:
+            d[:, 1] = camera.height_px - 1.0 - d[:, 1]
+        if flip_x != flip_y:  # one reflection reverses the angle sense
+            d[:, 4] = np.mod(np.pi - d[:, 4], np.pi)
+        out.append(d)
+    return out
+
+
+def chance_match_count(detections: np.ndarray, craters: CraterSet, position_moon: np.ndarray,
+                       R_moon_from_cam: np.ndarray, camera: Camera, epsilon: float) -> float:
+    """Mean number of matches of the mirrored detections: what a wrong position scores by chance."""
+    counts = [match_at_position(d, craters, position_moon, R_moon_from_cam, camera, epsilon)[0].shape[0]
+              for d in mirrored_detections(detections, camera)]
+    return float(np.mean(counts))
 
 
 def positions_from_single_crater(detections: np.ndarray, centres_moon: np.ndarray, up_moon: np.ndarray,
@@ -229,6 +274,7 @@ def identify_craters(detections: np.ndarray, craters: CraterSet, prior: PosePrio
     R = prior.R_moon_from_cam
     limit = prior.sigma_pos_m + config.hypothesis_slack_m
     needed = config.match_ratio * n_det
+    epsilon = effective_epsilon(config, camera)
 
     # Largest detections first: their single-crater solves are the most accurate.
     size_order = np.argsort(-detections[:, 2], kind="stable")
@@ -238,7 +284,8 @@ def identify_craters(detections: np.ndarray, craters: CraterSet, prior: PosePrio
     pair_det, pair_cat = pair_det[pair_order], pair_cat[pair_order]
     pair_rank = rank[pair_det]
 
-    best = (nothing, np.zeros(0), np.full(3, np.nan))
+    best = (nothing, np.zeros(0), np.full(3, np.nan), 0.0)  # matches, distances, position, chance
+    accepted = False
     n_scored = 0
     any_in_box = False
     for start in range(0, n_det, config.batch_size):
@@ -254,27 +301,29 @@ def identify_craters(detections: np.ndarray, craters: CraterSet, prior: PosePrio
         any_in_box = True
         for position in positions[inside]:
             n_scored += 1
-            matches, dist = match_at_position(detections, craters, position, R, camera, config.epsilon)
-            if matches.shape[0] > best[0].shape[0]:
-                best = (matches, dist, position)
+            matches, dist = match_at_position(detections, craters, position, R, camera, epsilon)
             if matches.shape[0] > 1 and matches.shape[0] >= 0.5 * needed:
                 matches, dist, position = _refine(detections, craters, matches, dist, position, prior, camera,
-                                                  config, up)
-                if matches.shape[0] > best[0].shape[0]:
-                    best = (matches, dist, position)
-            if best[0].shape[0] > needed or n_scored >= config.max_hypotheses:
+                                                  config, up, epsilon)
+            if matches.shape[0] > needed:
+                chance = chance_match_count(detections, craters, position, R, camera, epsilon)
+                if matches.shape[0] - chance > config.match_ratio * (n_det - chance):
+                    best, accepted = (matches, dist, position, chance), True
+                    break
+            if not accepted and matches.shape[0] > best[0].shape[0]:
+                best = (matches, dist, position, 0.0)
+            if n_scored >= config.max_hypotheses:
                 break
-        if best[0].shape[0] > needed or n_scored >= config.max_hypotheses:
+        if accepted or n_scored >= config.max_hypotheses:
             break
-    matches, dist, position = best
+    matches, dist, position, chance = best
     if not any_in_box:
         return Identification("no-candidates", nothing, np.full(3, np.nan), np.zeros(0), n_scored)
-    status = "ok" if matches.shape[0] > needed else "cid-failed"
-    return Identification(status, matches, position, dist, n_scored)
+    return Identification("ok" if accepted else "cid-failed", matches, position, dist, n_scored, chance)
 
 
 def _refine(detections: np.ndarray, craters: CraterSet, matches: np.ndarray, dist: np.ndarray, position: np.ndarray,
-            prior: PosePrior, camera: Camera, config: IdentifyConfig, up: np.ndarray):
+            prior: PosePrior, camera: Camera, config: IdentifyConfig, up: np.ndarray, epsilon: float):
     """Re-solve the position from every matched pair and re-score (PECAN's refinement step).
 
     The new position is the median of the single-pair solutions (robust to a wrong match).
@@ -287,7 +336,7 @@ def _refine(detections: np.ndarray, craters: CraterSet, matches: np.ndarray, dis
         if not np.any(valid):
             break
         candidate = np.median(positions[valid], axis=0)
-        new_matches, new_dist = match_at_position(detections, craters, candidate, R, camera, config.epsilon)
+        new_matches, new_dist = match_at_position(detections, craters, candidate, R, camera, epsilon)
         if new_matches.shape[0] < matches.shape[0]:
             break
         improved = new_matches.shape[0] > matches.shape[0] or new_dist.sum() < dist.sum()

@@ -221,3 +221,23 @@ def test_image_without_detections_is_a_status():
     prior = PosePrior(scene.position_moon, scene.R_moon_from_cam)
     est = locate_image(np.zeros((0, 5)), prior, CatalogueIndex(table), scene.camera)
     assert est.status == "no-detections" and np.all(np.isnan(est.position_moon))
+
+
+def test_chance_matches_do_not_pass_as_an_identification():
+    # A crowded field of small craters in a small image: within 20 px nearly any detection has
+    # a catalogued crater, so the paper's criterion alone (> 60 % matched) is met by pure chance.
+    from stella.geometry import Camera
+    from stella.identify import IdentifyConfig, mirrored_detections
+
+    camera = Camera.from_fov(256, 256, 60.0)
+    scene = make_scene(5, off_nadir_deg=30.0, n_craters=150, camera=camera, axis_px_range=(2.5, 6.0))
+    craters = CraterSet(scene.crater_id, scene.centres_moon, scene.a_m, scene.b_m, scene.theta_rad)
+    prior = draw_prior(scene.position_moon, scene.R_moon_from_cam, 11_000.0, 0.02, np.random.default_rng(2))
+    unscaled = IdentifyConfig(epsilon_focal_px=0.0)  # the paper's 20 px as is
+    fake = mirrored_detections(scene.ellipses, camera)[2]  # right sizes and density, wrong geometry
+    result = identify_craters(fake, craters, prior, camera, unscaled)
+    assert result.status == "cid-failed"
+    assert result.n_matches > 0.6 * len(fake)  # ... although most detections "matched"
+    genuine = identify_craters(scene.ellipses, craters, prior, camera, unscaled)
+    assert genuine.status == "ok"
+    assert np.linalg.norm(genuine.position_moon - scene.position_moon) < 2_000.0

@@ -1,0 +1,179 @@
+"""Benchmark STELLA-core (visibility query -> CID -> robust PnC) on synthetic scenes.
+
+Scenes: 100 km altitude, off-nadir 20-65 deg in 5 deg steps, random places and headings on the
+whole Moon, 1024 x 1024 px with a 60 deg FOV, against the full synthetic global catalogue.
+Ground truth: every catalogued crater whose image is a valid ellipse with its centre inside the
+frame and a semi-minor axis of at least ``--min-gt-axis-px``. Detections: Gaussian noise on
+x, y, a, b (and theta), ``--outliers`` spurious and ``--misses`` missed craters. Priors drawn
+uniformly within 11 km / 0.02 deg (paper section 5.1).
+
+Rows: ``core`` (the pipeline), ``core-6`` (safeguard), ``oracle`` (PnC from the prior with
+the true correspondences: the floor for identification and robustness), and the same two with
+the attitude held at the prior (``--hold-attitude`` rows, the authors' public PnC setting).
+
+    python benchmarks/bench_locate.py --scenes 200 --noise 0 0.5 1 2 4
+
+Prints a table per noise level and writes ``benchmarks/results/locate.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from catalogue_tools.index import CatalogueIndex
+from stella.geometry import (
+    MOON_RADIUS_M,
+    Camera,
+    angular_error_rad,
+    ellipses_in_image,
+    nominal_attitude,
+    project_craters,
+    surface_error_m,
+)
+from stella.locate import LocateConfig, locate_image
+from stella.pose import PoseConfig, estimate_pose
+from stella.simulate import DetectionNoise, draw_prior, simulate_detections
+from stella.types import CraterSet
+
+
+def default_catalogue() -> Path:
+    """The synthetic global catalogue (seed 0), built once and cached."""
+    import subprocess
+
+    cache = Path.home() / ".cache" / "stella" / "bench" / "synthetic_catalogue_seed0.parquet"
+    if not cache.is_file():
+        print(f"building the synthetic global catalogue -> {cache}")
+        subprocess.run(["catalogue", "build", "--source", "synthetic", "--seed", "0", "--out", str(cache)], check=True)
+    return cache
+
+
+def random_pose(rng: np.random.Generator, off_nadir_deg: float, altitude_m: float = 100e3):
+    v = rng.normal(size=3)
+    up = v / np.linalg.norm(v)
+    ref = np.array([0.0, 0.0, 1.0]) if abs(up[2]) < 0.99 else np.array([1.0, 0.0, 0.0])
+    east = np.cross(ref, up)
+    east /= np.linalg.norm(east)
+    north = np.cross(up, east)
+    heading = rng.uniform(0, 2 * np.pi)
+    along = np.cos(heading) * north + np.sin(heading) * east
+    position = (MOON_RADIUS_M + altitude_m) * up
+    return position, nominal_attitude(position, along, np.radians(off_nadir_deg))
+
+
+def make_case(index: CatalogueIndex, camera: Camera, rng: np.random.Generator, min_gt_axis_px: float):
+    off_nadir = float(rng.choice(np.arange(20.0, 66.0, 5.0)))
+    position, R = random_pose(rng, off_nadir)
+    rows = index.visible_subcatalogue(position, R, camera, sigma_pos_m=0.0, sigma_att_deg=0.0,
+                                      min_axis_px=min_gt_axis_px)
+    arr = index.arrays
+    proj = project_craters(arr.centres_moon[rows], arr.a_m[rows], arr.b_m[rows], arr.theta_rad[rows], position, R,
+                           camera)
+    ok = proj.visible & ellipses_in_image(proj.ellipses, camera)
+    ok[ok] &= proj.ellipses[ok, 3] >= min_gt_axis_px
+    return off_nadir, position, R, rows[ok], proj.ellipses[ok]
+
+
+def summarise(rows: list[dict]) -> dict:
+    out = {}
+    for method in sorted({r["method"] for r in rows}):
+        sel = [r for r in rows if r["method"] == method]
+        ok = [r for r in sel if r["ok"]]
+        pe = np.array([r["position_error_m"] for r in ok])
+        ae = np.array([r["angular_error_deg"] for r in ok])
+        se = np.array([r["surface_error_m"] for r in ok])
+        rt = np.array([r["runtime_s"] for r in sel])
+        out[method] = {
+            "images": len(sel), "with_pose": len(ok), "fraction_with_pose": len(ok) / max(len(sel), 1),
+            "position_error_m": {"median": float(np.median(pe)) if pe.size else None,
+                                 "p95": float(np.percentile(pe, 95)) if pe.size else None,
+                                 "mean": float(pe.mean()) if pe.size else None},
+            "angular_error_deg": {"median": float(np.median(ae)) if ae.size else None},
+            "surface_error_m": {"median": float(np.median(se)) if se.size else None},
+            "runtime_s": {"median": float(np.median(rt)), "p95": float(np.percentile(rt, 95))},
+            "statuses": {s: sum(1 for r in sel if r["status"] == s) for s in sorted({r["status"] for r in sel})},
+        }
+    return out
+
+
+def print_table(noise: float, summary: dict) -> None:
+    print(f"\nnoise {noise} px")
+    print(f"{'method':<22} {'pose %':>7} {'pos med m':>10} {'pos p95 m':>10} {'ang med deg':>12} "
+          f"{'surf med m':>11} {'rt med s':>9} {'rt p95 s':>9}  statuses")
+    for method, s in summary.items():
+        def fmt(v, spec):
+            return format(v, spec) if v is not None else "-"
+        print(f"{method:<22} {100 * s['fraction_with_pose']:>7.1f} {fmt(s['position_error_m']['median'], '10.1f')} "
+              f"{fmt(s['position_error_m']['p95'], '10.1f')} {fmt(s['angular_error_deg']['median'], '12.5f')} "
+              f"{fmt(s['surface_error_m']['median'], '11.1f')} {s['runtime_s']['median']:>9.3f} "
+              f"{s['runtime_s']['p95']:>9.3f}  {s['statuses']}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--catalogue", type=Path, default=None, help="catalogue.parquet (default: synthetic, cached)")
+    parser.add_argument("--scenes", type=int, default=200)
+    parser.add_argument("--noise", type=float, nargs="+", default=[1.0])
+    parser.add_argument("--outliers", type=float, default=0.2)
+    parser.add_argument("--misses", type=float, default=0.2)
+    parser.add_argument("--min-gt-axis-px", type=float, default=4.0)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--hold-attitude", action="store_true", help="also run with the attitude held at the prior")
+    parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "locate.json")
+    args = parser.parse_args()
+    threadpool_limits(1)  # one core per image, as the target says
+
+    catalogue = args.catalogue or default_catalogue()
+    t0 = time.perf_counter()
+    index = CatalogueIndex(catalogue)
+    print(f"catalogue {catalogue}: {len(index)} craters, index built in {time.perf_counter() - t0:.1f} s")
+    camera = Camera.from_fov(1024, 1024, 60.0)
+    variants = [""] + ([" (attitude held)"] if args.hold_attitude else [])
+    config = LocateConfig()
+    results = {"config": {k: v for k, v in vars(args).items() if k != "out"}, "levels": {}}
+    results["config"]["catalogue"] = str(catalogue)
+    for noise in args.noise:
+        rng = np.random.default_rng(args.seed)
+        rows: list[dict] = []
+        for _ in range(args.scenes):
+            off_nadir, position, R, gt_rows, gt = make_case(index, camera, rng, args.min_gt_axis_px)
+            det, _, source = simulate_detections(gt, camera, DetectionNoise(noise, args.outliers, args.misses), rng)
+            prior = draw_prior(position, R, 11_000.0, 0.02, rng)
+            for suffix in variants:
+                p = prior if not suffix else dataclasses.replace(prior, sigma_att_deg=0.0)
+                est = locate_image(det, p, index, camera, config)
+                real = source >= 0
+                arr = index.arrays
+                craters = CraterSet(arr.crater_id, arr.centres_moon, arr.a_m, arr.b_m, arr.theta_rad).subset(
+                    gt_rows[source[real]])
+                t = time.perf_counter()
+                oracle = estimate_pose(det[real], craters, p, camera, config=PoseConfig())
+                oracle = dataclasses.replace(oracle, runtime_s=time.perf_counter() - t)
+                for method, e in ((f"core{suffix}", est), (f"core-6{suffix}", est), (f"oracle{suffix}", oracle)):
+                    keep = e.ok and (not method.startswith("core-6") or e.n_inliers >= 6)
+                    row = {"method": method, "ok": bool(keep), "status": e.status if (e.ok is False or keep)
+                           else "few-inliers", "runtime_s": e.runtime_s, "off_nadir_deg": off_nadir,
+                           "n_detections": int(det.shape[0]), "n_matches": e.n_matches}
+                    if keep:
+                        row["position_error_m"] = float(np.linalg.norm(e.position_moon - position))
+                        row["angular_error_deg"] = float(np.degrees(angular_error_rad(e.R_moon_from_cam, R)))
+                        row["surface_error_m"] = float(surface_error_m(e.position_moon, e.R_moon_from_cam, position, R))
+                    rows.append(row)
+        summary = summarise(rows)
+        summary["detections_per_image"] = {"median": float(np.median([r["n_detections"] for r in rows]))}
+        print_table(noise, {k: v for k, v in summary.items() if k != "detections_per_image"})
+        print(f"median detections per image: {summary['detections_per_image']['median']:.0f}")
+        results["levels"][str(noise)] = summary
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(results, indent=2) + "\n")
+    print(f"\nwrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

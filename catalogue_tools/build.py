@@ -1,0 +1,189 @@
+"""``catalogue build`` and ``catalogue info`` as library functions (the CLI only wires them).
+
+:func:`build_catalogue` writes ``catalogue.parquet`` and ``catalogue.meta.json`` beside it;
+:func:`catalogue_summary` returns the text that ``catalogue info`` prints.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from stella.errors import InputError
+from stella.geometry import MOON_RADIUS_M
+from stella.io import atomic_write_json, atomic_write_table, build_manifest, read_json
+
+from catalogue_tools.dem import Terrain, resolve_dem
+from catalogue_tools.rim import DEFAULT_RIM_POINTS, apply_rim_correction
+from catalogue_tools.robbins import RobbinsFilter, read_robbins_csv
+from catalogue_tools.schema import catalogue_arrays, load_catalogue, meta_path_for, validate_catalogue_table
+from catalogue_tools.synthetic import build_synthetic_catalogue
+
+SOURCES = ("robbins", "synthetic")
+
+
+@dataclasses.dataclass(frozen=True)
+class BuildConfig:
+    """Options of ``catalogue build`` (recorded in ``catalogue.meta.json``)."""
+
+    source: str
+    out: str
+    robbins_csv: str | None = None
+    seed: int = 0
+    min_diameter_km: float | None = None
+    max_diameter_km: float | None = None
+    region: tuple[float, float, float, float] | None = None
+    dem: str | None = None
+    rim_correction: bool = True
+    rim_points: int = DEFAULT_RIM_POINTS
+
+
+def parse_region(text: str | None) -> tuple[float, float, float, float] | None:
+    """``"lat_min,lat_max,lon_min,lon_max"`` (degrees) -> tuple; lon_min > lon_max wraps across 180."""
+    if text is None or text == "":
+        return None
+    parts = text.split(",")
+    try:
+        values = tuple(float(p) for p in parts)
+    except ValueError:
+        raise InputError(f"--region {text!r}: expected four numbers lat_min,lat_max,lon_min,lon_max") from None
+    if len(values) != 4:
+        raise InputError(f"--region {text!r}: expected four numbers lat_min,lat_max,lon_min,lon_max")
+    lat_min, lat_max, lon_min, lon_max = values
+    if not (-90.0 <= lat_min < lat_max <= 90.0):
+        raise InputError(f"--region {text!r}: need -90 <= lat_min < lat_max <= 90")
+    if not (-180.0 <= lon_min <= 180.0 and -180.0 <= lon_max <= 180.0):
+        raise InputError(f"--region {text!r}: longitudes must lie in [-180, 180]")
+    return values  # type: ignore[return-value]
+
+
+def build_catalogue(config: BuildConfig, progress: bool = True) -> dict[str, Any]:
+    """Build the catalogue named by ``config`` and write it with its ``catalogue.meta.json``.
+
+    Returns the meta dict (also written to disk).
+    """
+    if config.source not in SOURCES:
+        raise InputError(f"--source {config.source!r}: expected one of {', '.join(SOURCES)}")
+    if config.rim_points < 1:
+        raise InputError(f"--rim-points {config.rim_points}: must be >= 1")
+    out = Path(config.out)
+    timings: dict[str, float] = {}
+    start = time.perf_counter()
+    inputs: dict[str, str] = {}
+    if config.source == "robbins":
+        if not config.robbins_csv:
+            raise InputError("--source robbins needs --robbins-csv PATH")
+        table, info = read_robbins_csv(config.robbins_csv, RobbinsFilter(config.min_diameter_km, config.max_diameter_km,
+                                                                         config.region), progress=progress)
+        inputs["robbins_csv"] = config.robbins_csv
+        frame = "MOON_ME"
+    else:
+        min_d = 1.0 if config.min_diameter_km is None else config.min_diameter_km
+        if not min_d > 0:
+            raise InputError(f"--min-diameter-km {min_d}: must be > 0")
+        if config.max_diameter_km is not None and not config.max_diameter_km > min_d:
+            raise InputError(f"--max-diameter-km {config.max_diameter_km}: must exceed --min-diameter-km {min_d}")
+        table, info = build_synthetic_catalogue(seed=config.seed, min_diameter_km=min_d,
+                                                max_diameter_km=config.max_diameter_km, region=config.region)
+        frame = "MOON_FIXED"
+    timings["read_or_generate_s"] = time.perf_counter() - start
+
+    dem_name = None
+    if config.rim_correction:
+        t0 = time.perf_counter()
+        dem = resolve_dem(config.dem)
+        dem_name = dem.name
+        if config.dem is not None:
+            inputs["dem"] = config.dem
+            if config.source == "robbins":
+                # A real LOLA DEM holds every catalogued crater's relief already.
+                table = table.set_column(table.column_names.index("in_base_dem"), "in_base_dem",
+                                         pa.array(np.ones(table.num_rows, dtype=bool)))
+        terrain = Terrain.from_catalogue(table, dem=dem)
+        table = apply_rim_correction(table, terrain, n_points=config.rim_points, progress=progress)
+        timings["rim_correction_s"] = time.perf_counter() - t0
+    table = validate_catalogue_table(table, source=out)
+    t0 = time.perf_counter()
+    atomic_write_table(out, table)
+    timings["write_s"] = time.perf_counter() - t0
+    timings["total_s"] = time.perf_counter() - start
+
+    rim = table["rim_height_m"].to_numpy()
+    counts = {"n_craters": table.num_rows, **{k: v for k, v in info.items() if k.startswith("n_")}}
+    meta = build_manifest(
+        "catalogue build", config=dataclasses.asdict(config), seeds={"synthetic": config.seed} if config.source == "synthetic" else {},
+        inputs=inputs, counts=counts,
+        source=config.source, frame=frame,
+        reference_radius_m=MOON_RADIUS_M,
+        angle_convention="theta_rad from local East towards local North (stella.geometry.local_enu_frame)"
+        + ("; Robbins DIAM_ELLI_ANGLE_IMG read in this convention (unconfirmed)" if config.source == "robbins" else ""),
+        rim_correction={"applied": bool(config.rim_correction), "method": "median of terrain heights on the rim",
+                        "n_points": config.rim_points if config.rim_correction else 0,
+                        "rim_height_m": {"min": float(rim.min()), "median": float(np.median(rim)),
+                                         "max": float(rim.max())} if rim.size else None},
+        dem=dem_name, terrain="dem + relief of craters with in_base_dem = false (catalogue_tools.dem.Terrain)",
+        details=info, timings_s={k: round(v, 3) for k, v in timings.items()})
+    atomic_write_json(meta_path_for(out), meta)
+    return meta
+
+
+def _histogram_lines(diameter_km: np.ndarray) -> list[str]:
+    edges = 2.0 ** np.arange(-3, 13)
+    counts, _ = np.histogram(diameter_km, bins=edges)
+    lines = []
+    peak = max(1, int(counts.max()) if counts.size else 1)
+    for lo, hi, n in zip(edges[:-1], edges[1:], counts):
+        if n == 0 and (lo < diameter_km.min() / 2 or lo > diameter_km.max()):
+            continue
+        bar = "#" * int(round(40 * np.log1p(n) / np.log1p(peak)))
+        lines.append(f"  {lo:8.3g} - {hi:<8.3g} km {n:>9d} {bar}")
+    return lines
+
+
+def catalogue_summary(path: str | Path) -> str:
+    """The report ``catalogue info`` prints: counts, diameter histogram, coverage, rim heights, provenance."""
+    path = Path(path)
+    table = load_catalogue(path)
+    arrays = catalogue_arrays(table)
+    n = len(arrays)
+    lines = [f"{path}: {n} craters"]
+    meta_file = meta_path_for(path)
+    if meta_file.is_file():
+        meta = read_json(meta_file)
+        rim = meta.get("rim_correction") or {}
+        lines.append(f"  source {meta.get('source')}, frame {meta.get('frame')}, seed {meta.get('seeds', {}).get('synthetic', '-')}, "
+                     f"dem {meta.get('dem')}, rim correction {'applied' if rim.get('applied') else 'not applied'}")
+    if "source" in table.column_names:
+        values, counts = np.unique(np.asarray(table["source"].to_pylist(), dtype=object).astype(str), return_counts=True)
+        lines.append("  by source: " + ", ".join(f"{v} {c}" for v, c in zip(values, counts)))
+    if n == 0:
+        return "\n".join(lines)
+    diameter_km = (arrays.a_m + arrays.b_m) / 1000.0
+    lines.append(f"  diameter (a + b): {diameter_km.min():.3f} - {diameter_km.max():.1f} km, median {np.median(diameter_km):.3f} km")
+    for threshold in (1, 2, 5, 10, 20, 50, 100):
+        lines.append(f"    N(D >= {threshold:>3d} km) = {int(np.sum(diameter_km >= threshold))}")
+    lines.append("  diameter histogram (log-scaled bars):")
+    lines.extend(_histogram_lines(diameter_km))
+    ratio = arrays.a_m / arrays.b_m
+    lines.append(f"  ellipticity a/b: median {np.median(ratio):.3f}, 95th percentile {np.percentile(ratio, 95):.3f}")
+    # Coverage: share of the sphere's area in 1 x 1 deg cells that hold at least one crater.
+    lat_bin = np.clip(np.floor(arrays.lat_deg + 90.0).astype(int), 0, 179)
+    lon_bin = np.clip(np.floor(arrays.lon_deg + 180.0).astype(int), 0, 359)
+    occupied = np.zeros((180, 360), dtype=bool)
+    occupied[lat_bin, lon_bin] = True
+    band_area = np.sin(np.radians(np.arange(-89, 91))) - np.sin(np.radians(np.arange(-90, 90)))
+    covered = float((occupied * band_area[:, None]).sum() / (2.0 * 360.0))
+    area_km2 = 4.0 * np.pi * (MOON_RADIUS_M / 1000.0) ** 2 * covered
+    lines.append(f"  coverage: lat {arrays.lat_deg.min():.2f} .. {arrays.lat_deg.max():.2f} deg, "
+                 f"lon {arrays.lon_deg.min():.2f} .. {arrays.lon_deg.max():.2f} deg; "
+                 f"{100 * covered:.1f} % of the Moon's area in 1-deg cells with craters")
+    if area_km2 > 0:
+        lines.append(f"  density over covered cells: {n / area_km2 * 1e6:.0f} craters per 10^6 km^2")
+    rim = arrays.rim_height_m
+    lines.append(f"  rim height: min {rim.min():.1f} m, median {np.median(rim):.1f} m, max {rim.max():.1f} m")
+    return "\n".join(lines)

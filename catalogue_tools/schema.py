@@ -1,0 +1,265 @@
+"""The ``catalogue.parquet`` schema (CONVENTIONS.md "Ellipses and craters"), its validation and loading.
+
+A catalogue is a Parquet table with one row per crater and these required columns:
+
+=================  =======  ==========================================================
+column             type     meaning
+=================  =======  ==========================================================
+``crater_id``      int64    unique key (Robbins rows keep their string ``CRATER_ID`` too)
+``lat_deg``        float64  planetocentric latitude of the rim centre, [-90, 90]
+``lon_deg``        float64  east-positive longitude, (-180, 180]
+``a_m``            float64  rim semi-major axis, metres (> 0)
+``b_m``            float64  rim semi-minor axis, metres (0 < b <= a)
+``theta_rad``      float64  major-axis angle in [0, pi), from local East towards local North
+``x_m, y_m, z_m``  float64  rim centre in ``MOON_FIXED``, on the rim-height-corrected surface
+``radius_m``       float64  norm of (x, y, z) = 1 737 400 m + ``rim_height_m``
+``rim_height_m``   float64  median rim height above the 1737.4 km sphere (0 if uncorrected)
+=================  =======  ==========================================================
+
+Optional columns written by ``catalogue build``: ``source`` (string), ``in_base_dem`` (bool:
+the crater's relief is already in the base DEM, so :class:`catalogue_tools.dem.Terrain` does
+not add it again), and for Robbins the 21 source columns under their own names.
+
+The local East/North frame is :func:`stella.geometry.local_enu_frame` (East = unit(z x Up),
+North = Up x East; the x axis replaces z within ~2 m of a pole).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from stella.errors import InputError
+from stella.geometry import MOON_RADIUS_M
+
+REQUIRED_COLUMNS: tuple[str, ...] = ("crater_id", "lat_deg", "lon_deg", "a_m", "b_m", "theta_rad",
+                                     "x_m", "y_m", "z_m", "radius_m", "rim_height_m")
+FLOAT_COLUMNS: tuple[str, ...] = REQUIRED_COLUMNS[1:]
+
+#: Where the catalogue's provenance lives: ``catalogue.parquet`` -> ``catalogue.meta.json``.
+META_SUFFIX = ".meta.json"
+
+
+def meta_path_for(catalogue_path: str | Path) -> Path:
+    """``catalogue.parquet`` -> ``catalogue.meta.json`` (same folder, same stem)."""
+    path = Path(catalogue_path)
+    return path.with_name(path.stem + META_SUFFIX)
+
+
+def latlon_to_unit(lat_deg: np.ndarray, lon_deg: np.ndarray) -> np.ndarray:
+    """Unit vectors (N, 3) in ``MOON_FIXED`` of planetocentric (lat, lon) in degrees."""
+    lat = np.radians(np.asarray(lat_deg, dtype=float))
+    lon = np.radians(np.asarray(lon_deg, dtype=float))
+    cos_lat = np.cos(lat)
+    return np.stack([cos_lat * np.cos(lon), cos_lat * np.sin(lon), np.sin(lat)], axis=-1)
+
+
+def unit_to_latlon(vectors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(lat_deg, lon_deg) of vectors (..., 3); longitude in (-180, 180]."""
+    v = np.asarray(vectors, dtype=float)
+    lat = np.degrees(np.arctan2(v[..., 2], np.hypot(v[..., 0], v[..., 1])))
+    return lat, wrap_longitude_deg(np.degrees(np.arctan2(v[..., 1], v[..., 0])))
+
+
+def wrap_longitude_deg(lon_deg: np.ndarray) -> np.ndarray:
+    """Map longitudes (any range, e.g. Robbins' 0-360) to (-180, 180]."""
+    lon = np.mod(np.asarray(lon_deg, dtype=float), 360.0)
+    return np.where(lon > 180.0, lon - 360.0, lon)
+
+
+def in_region(lat_deg: np.ndarray, lon_deg: np.ndarray,
+              region: tuple[float, float, float, float] | None) -> np.ndarray:
+    """Mask of points inside ``(lat_min, lat_max, lon_min, lon_max)`` degrees (None: all).
+
+    Longitudes in (-180, 180]; ``lon_min > lon_max`` is a box that wraps across 180.
+    """
+    lat = np.asarray(lat_deg, dtype=float)
+    lon = wrap_longitude_deg(lon_deg)
+    if region is None:
+        return np.ones(lat.shape, dtype=bool)
+    lat_min, lat_max, lon_min, lon_max = region
+    in_lat = (lat >= lat_min) & (lat <= lat_max)
+    if lon_min <= lon_max:
+        in_lon = (lon >= lon_min) & (lon <= lon_max)
+    else:
+        in_lon = (lon >= lon_min) | (lon <= lon_max)
+    return in_lat & in_lon
+
+
+@dataclasses.dataclass(frozen=True)
+class CatalogueArrays:
+    """The required catalogue columns as numpy arrays (float64, SI), one row per crater.
+
+    Built by :func:`catalogue_arrays` from a table that :func:`load_catalogue` validated;
+    ``centres_moon`` is the (N, 3) stack of ``x_m, y_m, z_m`` (``MOON_FIXED``, m).
+    """
+
+    crater_id: np.ndarray
+    lat_deg: np.ndarray
+    lon_deg: np.ndarray
+    a_m: np.ndarray
+    b_m: np.ndarray
+    theta_rad: np.ndarray
+    centres_moon: np.ndarray
+    radius_m: np.ndarray
+    rim_height_m: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.crater_id.shape[0])
+
+
+def catalogue_arrays(table: pa.Table | Mapping[str, Any] | CatalogueArrays) -> CatalogueArrays:
+    """Required columns of a catalogue table (pyarrow Table or mapping of arrays) as numpy arrays."""
+    if isinstance(table, CatalogueArrays):
+        return table
+
+    def column(name: str, dtype: type) -> np.ndarray:
+        col = table[name]
+        if isinstance(col, (pa.ChunkedArray, pa.Array)):
+            col = col.to_numpy()
+        return np.ascontiguousarray(np.asarray(col, dtype=dtype))
+
+    centres = np.column_stack([column("x_m", float), column("y_m", float), column("z_m", float)])
+    return CatalogueArrays(crater_id=column("crater_id", np.int64), lat_deg=column("lat_deg", float),
+                           lon_deg=column("lon_deg", float), a_m=column("a_m", float),
+                           b_m=column("b_m", float), theta_rad=column("theta_rad", float),
+                           centres_moon=centres, radius_m=column("radius_m", float),
+                           rim_height_m=column("rim_height_m", float))
+
+
+def crater_columns(lat_deg: np.ndarray, lon_deg: np.ndarray, a_m: np.ndarray, b_m: np.ndarray,
+                   theta_rad: np.ndarray, rim_height_m: np.ndarray | float = 0.0) -> dict[str, np.ndarray]:
+    """The derived catalogue columns for craters given by centre, axes and rim height.
+
+    Normalises the ellipse (swaps axes so ``a >= b``, adding pi/2 to the angle, and wraps the
+    angle into [0, pi)), wraps longitude into (-180, 180] and places the centre at radius
+    ``MOON_RADIUS_M + rim_height_m``.
+
+    Returns
+    -------
+    dict of float64 arrays: ``lat_deg, lon_deg, a_m, b_m, theta_rad, x_m, y_m, z_m, radius_m,
+    rim_height_m``.
+    """
+    lat = np.asarray(lat_deg, dtype=float)
+    lon = wrap_longitude_deg(lon_deg)
+    a = np.asarray(a_m, dtype=float)
+    b = np.asarray(b_m, dtype=float)
+    theta = np.asarray(theta_rad, dtype=float)
+    swap = b > a
+    a, b = np.where(swap, b, a), np.where(swap, a, b)
+    theta = np.mod(np.where(swap, theta + np.pi / 2.0, theta), np.pi)
+    theta = np.where(theta >= np.pi, 0.0, theta)  # mod can round up to pi exactly
+    rim = np.broadcast_to(np.asarray(rim_height_m, dtype=float), lat.shape).astype(float)
+    radius = MOON_RADIUS_M + rim
+    xyz = latlon_to_unit(lat, lon) * radius[..., None]
+    return {"lat_deg": lat, "lon_deg": lon, "a_m": a, "b_m": b, "theta_rad": theta,
+            "x_m": xyz[..., 0], "y_m": xyz[..., 1], "z_m": xyz[..., 2], "radius_m": radius,
+            "rim_height_m": rim}
+
+
+def with_rim_heights(table: pa.Table, rim_height_m: np.ndarray) -> pa.Table:
+    """Return ``table`` with ``rim_height_m``, ``radius_m`` and ``x_m, y_m, z_m`` replaced."""
+    rim = np.asarray(rim_height_m, dtype=float)
+    lat = table["lat_deg"].to_numpy()
+    lon = table["lon_deg"].to_numpy()
+    radius = MOON_RADIUS_M + rim
+    xyz = latlon_to_unit(lat, lon) * radius[:, None]
+    for name, values in (("x_m", xyz[:, 0]), ("y_m", xyz[:, 1]), ("z_m", xyz[:, 2]),
+                         ("radius_m", radius), ("rim_height_m", rim)):
+        table = table.set_column(table.column_names.index(name), name, pa.array(values, pa.float64()))
+    return table
+
+
+def _first_bad_row(mask: np.ndarray) -> int:
+    return int(np.flatnonzero(mask)[0])
+
+
+def validate_catalogue_table(table: pa.Table, source: str | Path = "catalogue") -> pa.Table:
+    """Check the required columns, their types and value ranges; raise :class:`InputError` naming the first problem.
+
+    Returns the table with the required columns cast to their canonical types.
+    """
+    for name in REQUIRED_COLUMNS:
+        if name not in table.column_names:
+            raise InputError(f"{source}: missing column '{name}'")
+    for name in REQUIRED_COLUMNS:
+        col = table[name]
+        wanted = pa.int64() if name == "crater_id" else pa.float64()
+        if not (pa.types.is_integer(col.type) or pa.types.is_floating(col.type)):
+            raise InputError(f"{source}: column '{name}' has type {col.type}, expected {wanted}")
+        if col.null_count:
+            row = _first_bad_row(col.is_null().to_numpy(zero_copy_only=False))
+            raise InputError(f"{source}: column '{name}', row {row}: missing value")
+        if col.type != wanted:
+            table = table.set_column(table.column_names.index(name), name, col.cast(wanted))
+    arrays = catalogue_arrays(table)
+    ids = arrays.crater_id
+    if ids.size and np.unique(ids).size != ids.size:
+        _, first = np.unique(ids, return_index=True)
+        dup = np.setdiff1d(np.arange(ids.size), first)[0]
+        raise InputError(f"{source}: column 'crater_id', row {dup}: value {int(ids[dup])} is not unique")
+    checks = (
+        ("lat_deg", ~((arrays.lat_deg >= -90.0) & (arrays.lat_deg <= 90.0)), "latitude outside [-90, 90]"),
+        ("lon_deg", ~((arrays.lon_deg > -180.0) & (arrays.lon_deg <= 180.0)), "longitude outside (-180, 180]"),
+        ("b_m", ~(arrays.b_m > 0.0), "semi-minor axis must be > 0"),
+        ("a_m", ~(arrays.a_m >= arrays.b_m), "semi-major axis smaller than semi-minor axis"),
+        ("theta_rad", ~((arrays.theta_rad >= 0.0) & (arrays.theta_rad < np.pi)), "angle outside [0, pi)"),
+        ("radius_m", ~(np.abs(arrays.radius_m - np.linalg.norm(arrays.centres_moon, axis=1)) < 1.0),
+         "radius_m differs from |(x_m, y_m, z_m)| by more than 1 m"),
+        ("rim_height_m", ~(np.abs(arrays.radius_m - MOON_RADIUS_M - arrays.rim_height_m) < 1.0),
+         "radius_m - 1737400 differs from rim_height_m by more than 1 m"),
+    )
+    for name, bad, problem in checks:
+        if np.any(bad):
+            row = _first_bad_row(bad)
+            value = getattr(arrays, name)[row] if name != "radius_m" else arrays.radius_m[row]
+            raise InputError(f"{source}: column '{name}', row {row}: value {float(value)!r}: {problem}")
+    return table
+
+
+def load_catalogue(path: str | Path, columns: list[str] | None = None) -> pa.Table:
+    """Read and validate a ``catalogue.parquet``.
+
+    Parameters
+    ----------
+    path : the Parquet file written by ``catalogue build`` (or any table in this schema).
+    columns : extra columns to read besides the required ones (default: all columns).
+
+    Returns
+    -------
+    pyarrow.Table with the required columns in canonical types (``crater_id`` int64, the rest
+    float64) plus the optional ones. Use :func:`catalogue_arrays` for numpy arrays.
+
+    Raises
+    ------
+    InputError : missing file or column, wrong type, or a value out of range (named with its row).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: file not found")
+    try:
+        if columns is None:
+            table = pq.read_table(path)
+        else:
+            available = pq.read_schema(path).names
+            wanted = list(dict.fromkeys([*REQUIRED_COLUMNS, *columns]))
+            table = pq.read_table(path, columns=[c for c in wanted if c in available])
+    except (pa.ArrowInvalid, OSError) as exc:
+        raise InputError(f"{path}: not a readable Parquet file ({exc})") from None
+    return validate_catalogue_table(table, source=path)
+
+
+def catalogue_table(crater_id: np.ndarray, columns: Mapping[str, np.ndarray],
+                    extra: Mapping[str, Any] | None = None) -> pa.Table:
+    """Assemble a catalogue table in the canonical column order: required columns, then ``extra``."""
+    data: dict[str, pa.Array] = {"crater_id": pa.array(np.asarray(crater_id, dtype=np.int64), pa.int64())}
+    for name in FLOAT_COLUMNS:
+        data[name] = pa.array(np.asarray(columns[name], dtype=float), pa.float64())
+    for name, values in (extra or {}).items():
+        data[name] = values if isinstance(values, (pa.Array, pa.ChunkedArray)) else pa.array(values)
+    return pa.table(data)

@@ -1,0 +1,1 @@
+"""Dataset generation: orbits and SPICE geometry, poses for renderers, rendering, ground-truth ellipses and masks."""

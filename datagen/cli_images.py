@@ -1,0 +1,149 @@
+"""The image commands of ``datagen``: ``render``, ``masks``, ``dataset``, ``preview``.
+
+``register(app)`` adds them to the ``datagen`` typer app (``datagen/cli.py``). Commands only
+wire arguments to the library functions of :mod:`datagen.render`, :mod:`datagen.masks`,
+:mod:`datagen.dataset` and :mod:`datagen.preview`; errors are :class:`stella.errors.StellaError`
+and print as one line.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from stella.config import load_config, to_mapping
+from stella.errors import InputError
+from stella.io import atomic_write_json, build_manifest
+
+
+def _camera_for(poses_path: Path, camera_path: Optional[Path]):
+    from datagen.random_poses import read_camera
+
+    path = camera_path if camera_path is not None else poses_path.parent / "camera.json"
+    if not path.is_file():
+        raise InputError(f"{path}: camera.json not found (pass --camera)")
+    return read_camera(path), path
+
+
+def render_command(
+    poses: Path = typer.Option(..., "--poses", help="poses.parquet (camera.json beside it, or --camera)."),
+    catalogue: Optional[Path] = typer.Option(None, "--catalogue", help="catalogue.parquet whose terrain is drawn "
+                                             "(default: the bare sphere)."),
+    out: Path = typer.Option(..., "--out", help="Output folder; images go to OUT/images/{image_id:06d}.png."),
+    camera: Optional[Path] = typer.Option(None, "--camera", help="camera.json (default: beside poses.parquet)."),
+    config: Optional[Path] = typer.Option(None, "--config", help="YAML with the render settings (RenderConfig)."),
+    overrides: List[str] = typer.Option([], "--set", help="Override a render setting, e.g. --set bit_depth=16."),
+    dem: Optional[Path] = typer.Option(None, "--dem", help="Base DEM instead of the catalogue's own."),
+    force: bool = typer.Option(False, "--force", help="Redraw images that already exist."),
+    workers: int = typer.Option(1, "--workers", min=1, help="Worker processes on this machine."),
+    ray: bool = typer.Option(False, "--ray", help="Distribute over a Ray cluster (pip install '.[cluster]')."),
+    limit: Optional[int] = typer.Option(None, "--limit", min=0, help="Render only the first N poses."),
+) -> None:
+    """Render every pose (resumable: existing images are kept unless --force)."""
+    from datagen.random_poses import read_poses
+    from datagen.render import RenderConfig, render_poses
+
+    render_config = load_config(RenderConfig, config, overrides)
+    pose_set = read_poses(poses)
+    if limit is not None:
+        pose_set = pose_set.take(list(range(min(limit, len(pose_set)))))
+    cam, cam_path = _camera_for(poses, camera)
+    if catalogue is not None and not catalogue.is_file():
+        raise InputError(f"{catalogue}: catalogue file not found")
+    result = render_poses(pose_set, cam, str(catalogue) if catalogue else None, str(out), render_config,
+                          force=force, workers=workers, use_ray=ray, dem=str(dem) if dem else None)
+    out.mkdir(parents=True, exist_ok=True)
+    inputs = {"poses": poses, "camera": cam_path}
+    if catalogue is not None:
+        inputs["catalogue"] = catalogue
+    atomic_write_json(out / "render_manifest.json", build_manifest(
+        "datagen render", config=to_mapping(render_config), seeds={"render": render_config.seed}, inputs=inputs,
+        counts={"rendered": result.rendered, "kept_existing": result.skipped_existing, "failed": len(result.failed)},
+        seconds_per_image=result.seconds_per_image, wall_s=result.wall_s, workers=workers))
+    typer.echo(f"rendered {result.rendered} images ({result.seconds_per_image:.2f} s/image), "
+               f"kept {result.skipped_existing} existing, {len(result.failed)} failed -> {out / 'images'}")
+
+
+def masks_command(
+    dataset: Path = typer.Option(..., "--dataset", help="Dataset folder with poses.parquet and camera.json."),
+    catalogue: Path = typer.Option(..., "--catalogue", help="catalogue.parquet to project."),
+    config: Optional[Path] = typer.Option(None, "--config", help="YAML with the filter settings (MaskConfig)."),
+    overrides: List[str] = typer.Option([], "--set", help="Override a filter, e.g. --set min_b_px=5."),
+    images: Optional[Path] = typer.Option(None, "--images", help="Images to check (default DATASET/images; "
+                                          "missing or corrupt ones are named and skipped)."),
+    dem: Optional[Path] = typer.Option(None, "--dem", help="Base DEM for the line-of-sight test."),
+) -> None:
+    """Project the catalogue with the true poses: gt_ellipses.parquet and COCO annotations.json."""
+    from datagen.masks import MaskConfig, read_catalogue_view, write_ground_truth
+    from datagen.random_poses import read_camera, read_poses
+    from datagen.terrain_sampling import load_terrain
+
+    mask_config = load_config(MaskConfig, config, overrides)
+    poses = read_poses(dataset / "poses.parquet")
+    camera = read_camera(dataset / "camera.json")
+    view, _ = read_catalogue_view(catalogue)
+    terrain = load_terrain(str(catalogue), dem=str(dem) if dem else None) if mask_config.check_terrain_occlusion else None
+    images_dir = images if images is not None else dataset / "images"
+    if not images_dir.is_dir():
+        typer.echo(f"note: {images_dir} not found; writing ground truth for every pose", err=True)
+    result = write_ground_truth(dataset, poses, camera, view, mask_config, terrain=terrain, images_dir=images_dir)
+    atomic_write_json(dataset / "masks_manifest.json", build_manifest(
+        "datagen masks", config=to_mapping(mask_config),
+        inputs={"poses": dataset / "poses.parquet", "camera": dataset / "camera.json", "catalogue": catalogue},
+        counts={"images": result.n_images, "annotations": result.n_annotations,
+                "skipped_images": len(result.skipped_images)},
+        rejected=result.rejected, skipped_images={str(k): v for k, v in result.skipped_images.items()},
+        runtime_s=result.runtime_s))
+    typer.echo(f"{result.n_annotations} craters in {result.n_images} images "
+               f"({len(result.skipped_images)} images skipped) -> {dataset / 'gt_ellipses.parquet'}, "
+               f"{dataset / 'annotations.json'}")
+
+
+def dataset_command(
+    config: Path = typer.Option(..., "--config", help="Dataset config (configs/smoke.yaml, cresent_plus.yaml, "
+                                "cresent365_dataset.yaml) or a datagen orbit config."),
+    out: Path = typer.Option(..., "--out", help="Dataset folder to write."),
+    overrides: List[str] = typer.Option([], "--set", help="Override a config value, e.g. --set render.bit_depth=16."),
+    limit: Optional[int] = typer.Option(None, "--limit", min=0, help="Use only the first N poses."),
+    workers: int = typer.Option(1, "--workers", min=1, help="Render worker processes."),
+    force: bool = typer.Option(False, "--force", help="Redraw images that already exist."),
+    ray: bool = typer.Option(False, "--ray", help="Render on a Ray cluster."),
+) -> None:
+    """Poses, catalogue, images, ground truth and split.json: the dataset folder of CONVENTIONS.md."""
+    import dataclasses
+
+    from datagen.dataset import build_dataset, load_dataset_config
+
+    dataset_config = load_dataset_config(config, overrides)
+    if limit is not None:
+        dataset_config = dataclasses.replace(dataset_config, limit=limit)
+    started = time.perf_counter()
+    manifest = build_dataset(dataset_config, out, workers=workers, force=force, use_ray=ray, config_path=config)
+    counts = manifest["counts"]
+    typer.echo(f"dataset {out}: {counts['images']} images ({counts['rendered']} rendered, "
+               f"{manifest['render_seconds_per_image']:.2f} s/image), {counts['annotations']} craters, "
+               f"split {counts['split']}, {time.perf_counter() - started:.1f} s")
+
+
+def preview_command(
+    dataset: Path = typer.Argument(..., help="Dataset folder."),
+    image_id: int = typer.Option(..., "--image-id", help="Image to draw."),
+    out: Optional[Path] = typer.Option(None, "--out", help="PNG to write (default DATASET/previews/preview_ID.png)."),
+    scale: float = typer.Option(1.0, "--scale", min=0.05, max=8.0, help="Resize factor."),
+) -> None:
+    """Write a PNG of an image with its ground-truth ellipses drawn over it."""
+    from datagen.preview import write_preview
+
+    path = write_preview(dataset, image_id, out, scale=scale)
+    typer.echo(str(path))
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``render``, ``masks``, ``dataset`` and ``preview`` to the ``datagen`` app."""
+    app.command("render")(render_command)
+    app.command("masks")(masks_command)
+    app.command("dataset")(dataset_command)
+    app.command("preview")(preview_command)

@@ -1,0 +1,271 @@
+"""``datagen dataset``: poses, catalogue, images and ground truth in one dataset folder.
+
+The folder (CONVENTIONS.md): ``camera.json, poses.parquet, images/, gt_ellipses.parquet,
+annotations.json, split.json, manifest.json`` and ``catalogue.parquet`` (a copy, or its path in
+the manifest when it is large). Configs (``configs/``):
+
+* ``cresent_plus.yaml``: CRESENT+-like random poses (STELLA paper, section "CRESENT+"): 100 km,
+  off-nadir 20-65 deg in 5 deg steps, random locations, well-lit Sun, 60/20/20 split, 9,595
+  images at 1024 x 1024 (``--limit`` for fewer);
+* ``cresent365_dataset.yaml``: the orbit poses of ``datagen orbit --config cresent365.yaml``
+  (the orbit config itself is also accepted: ``--config configs/cresent365.yaml``);
+* ``smoke.yaml``: a dozen 256 x 256 images over a small synthetic region, in well under a minute.
+
+When ``catalogue.path`` is null the embedded synthetic world is used
+(:func:`datagen.terrain_sampling.synthetic_catalogue_path`, cached). Every step is resumable:
+poses are regenerated deterministically from the seed, existing images are kept (``--force``
+redraws them), and the ground truth is rewritten.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Sequence
+
+import numpy as np
+import pyarrow as pa
+import yaml
+
+from stella.config import load_config, to_mapping
+from stella.errors import ConfigError, InputError
+from stella.geometry import Camera
+from stella.io import atomic_write_bytes, atomic_write_json, atomic_write_table, build_manifest
+
+from datagen.masks import MaskConfig, read_catalogue_view, write_ground_truth
+from datagen.random_poses import RandomPoseConfig, poses_from_table, read_camera, read_poses, sample_random_poses
+from datagen.render import RenderConfig, render_poses
+from datagen.terrain_sampling import SyntheticWorldConfig, load_terrain, synthetic_catalogue_path
+
+#: Catalogues larger than this are referenced by path in the manifest instead of copied.
+COPY_CATALOGUE_MAX_BYTES = 200 * 1024 * 1024
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """Pinhole camera of random-pose datasets (orbit datasets take the orbit config's camera)."""
+
+    width_px: int = 1024
+    height_px: int = 1024
+    fov_deg: float = 60.0
+
+    def validate(self) -> None:
+        if self.width_px <= 0 or self.height_px <= 0:
+            raise ConfigError(f"field 'camera.width_px/height_px' value {self.width_px}x{self.height_px}: must be positive")
+        if not 0 < self.fov_deg < 180:
+            raise ConfigError(f"field 'camera.fov_deg' value {self.fov_deg!r}: must lie in (0, 180)")
+
+
+@dataclass(frozen=True)
+class PoseSource:
+    """Where poses come from: ``random`` (CRESENT+-like sampler) or ``orbit`` (``datagen orbit``)."""
+
+    source: Literal["random", "orbit"] = "random"
+    count: int = 12
+    random: RandomPoseConfig = field(default_factory=RandomPoseConfig)
+    #: A ``datagen orbit`` YAML (relative paths: from this config's folder).
+    orbit_config: str | None = None
+
+    def validate(self) -> None:
+        if self.count < 0:
+            raise ConfigError(f"field 'poses.count' value {self.count!r}: must be >= 0")
+        if self.source == "orbit" and not self.orbit_config:
+            raise ConfigError("field 'poses.orbit_config' value None: source 'orbit' needs a datagen orbit config")
+        self.random.validate()
+
+
+@dataclass(frozen=True)
+class CatalogueSource:
+    """A ``catalogue.parquet`` (relative paths: from this config's folder), or null: the synthetic world."""
+
+    path: str | None = None
+    dem: str | None = None
+    synthetic: SyntheticWorldConfig = field(default_factory=SyntheticWorldConfig)
+
+
+@dataclass(frozen=True)
+class SplitConfig:
+    """Fractions of images in train / val / test (a seeded random permutation)."""
+
+    train: float = 0.6
+    val: float = 0.2
+    test: float = 0.2
+
+    def validate(self) -> None:
+        parts = (self.train, self.val, self.test)
+        if any(p < 0 for p in parts) or abs(sum(parts) - 1.0) > 1e-9:
+            raise ConfigError(f"field 'split' value {list(parts)!r}: fractions must be >= 0 and sum to 1")
+
+
+@dataclass(frozen=True)
+class DatasetConfig:
+    """The ``datagen dataset`` config (module docstring)."""
+
+    name: str = "dataset"
+    seed: int = 0
+    #: Use only the first ``limit`` poses (None: all).
+    limit: int | None = None
+    camera: CameraSpec = field(default_factory=CameraSpec)
+    poses: PoseSource = field(default_factory=PoseSource)
+    catalogue: CatalogueSource = field(default_factory=CatalogueSource)
+    render: RenderConfig = field(default_factory=RenderConfig)
+    masks: MaskConfig = field(default_factory=MaskConfig)
+    split: SplitConfig = field(default_factory=SplitConfig)
+
+    def validate(self) -> None:
+        if self.limit is not None and self.limit < 0:
+            raise ConfigError(f"field 'limit' value {self.limit!r}: must be >= 0")
+        for part in (self.camera, self.poses, self.render, self.masks, self.split):
+            part.validate()
+
+
+def _resolve(path: str | None, base: Path | None) -> str | None:
+    if path is None:
+        return None
+    p = Path(path).expanduser()
+    if not p.is_absolute() and base is not None:
+        p = base / p
+    return str(p.resolve())
+
+
+def load_dataset_config(path: str | Path | None, overrides: Sequence[str] = ()) -> DatasetConfig:
+    """Load a dataset config; a ``datagen orbit`` config (top-level ``orbit`` and ``schedule``) is
+    accepted too and becomes an orbit dataset with every image in the test split.
+
+    Relative ``poses.orbit_config``, ``catalogue.path`` and ``catalogue.dem`` are resolved against
+    the config file's folder.
+    """
+    base = Path(path).resolve().parent if path is not None else None
+    if path is not None and Path(path).is_file():
+        try:
+            raw = yaml.safe_load(Path(path).read_text(encoding="utf-8")) or {}
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
+        if isinstance(raw, dict) and "orbit" in raw and "schedule" in raw:
+            from stella.config import merge, parse_overrides
+
+            data = {"name": Path(path).stem, "poses": {"source": "orbit", "orbit_config": str(Path(path).resolve())},
+                    "split": {"train": 0.0, "val": 0.0, "test": 1.0}}
+            data = merge(data, parse_overrides(overrides)) if overrides else data
+            from stella.config import from_mapping
+
+            config = from_mapping(DatasetConfig, data, source=str(path))
+            return config
+    try:
+        config = load_config(DatasetConfig, path, overrides)
+    except ConfigError as exc:
+        message = str(exc)
+        if message.startswith("field '") and path is not None:
+            raise ConfigError(f"{path}: {message}") from None
+        raise
+    poses = dataclasses.replace(config.poses, orbit_config=_resolve(config.poses.orbit_config, base))
+    catalogue = dataclasses.replace(config.catalogue, path=_resolve(config.catalogue.path, base),
+                                    dem=_resolve(config.catalogue.dem, base))
+    return dataclasses.replace(config, poses=poses, catalogue=catalogue)
+
+
+def make_split(image_ids: np.ndarray, config: SplitConfig, seed: int) -> dict[str, list[int]]:
+    """Seeded random split of ``image_ids`` into train / val / test (sorted lists)."""
+    ids = np.asarray(image_ids, dtype=np.int64)
+    order = np.random.default_rng([int(seed), 0x5B117]).permutation(ids.size)
+    n_train = int(round(config.train * ids.size))
+    n_val = int(round(config.val * ids.size))
+    parts = {"train": order[:n_train], "val": order[n_train:n_train + n_val], "test": order[n_train + n_val:]}
+    return {name: sorted(int(i) for i in ids[rows]) for name, rows in parts.items()}
+
+
+def _orbit_poses(config: DatasetConfig, out: Path, progress: bool) -> tuple[pa.Table, Camera, dict[str, Any]]:
+    from datagen.config import load_orbit_config
+    from datagen.orbit import run_orbit
+
+    orbit_path = Path(config.poses.orbit_config)
+    orbit_config = load_orbit_config(orbit_path)
+    orbit_dir = out / "orbit"
+    if not (orbit_dir / "manifest.json").is_file():
+        run_orbit(orbit_config, orbit_dir, config_path=orbit_path, progress=progress)
+    poses = read_poses(orbit_dir / "poses.parquet")
+    camera = read_camera(orbit_dir / "camera.json")
+    return poses.table, camera, {"orbit_config": str(orbit_path), "orbit_folder": str(orbit_dir)}
+
+
+def build_dataset(config: DatasetConfig, out_dir: str | Path, workers: int = 1, force: bool = False,
+                  use_ray: bool = False, progress: bool = True, config_path: str | Path | None = None) -> dict[str, Any]:
+    """Write the dataset folder of ``config`` to ``out_dir``; returns the manifest."""
+    started = time.perf_counter()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    timings: dict[str, float] = {}
+
+    # Catalogue.
+    t0 = time.perf_counter()
+    if config.catalogue.path is not None:
+        catalogue_path = Path(config.catalogue.path)
+        if not catalogue_path.is_file():
+            raise InputError(f"{catalogue_path}: catalogue file not found (config field 'catalogue.path')")
+        catalogue_origin = str(catalogue_path)
+    else:
+        catalogue_path = synthetic_catalogue_path(config.catalogue.synthetic, progress=progress)
+        catalogue_origin = f"synthetic world {to_mapping(config.catalogue.synthetic)} (cached at {catalogue_path})"
+    if catalogue_path.stat().st_size <= COPY_CATALOGUE_MAX_BYTES:
+        local = out / "catalogue.parquet"
+        if catalogue_path.resolve() != local.resolve():
+            atomic_write_bytes(local, catalogue_path.read_bytes())
+            meta = catalogue_path.with_name(catalogue_path.stem + ".meta.json")
+            if meta.is_file():
+                atomic_write_bytes(out / "catalogue.meta.json", meta.read_bytes())
+        catalogue_used = local
+    else:
+        catalogue_used = catalogue_path
+    catalogue, _ = read_catalogue_view(catalogue_used)
+    timings["catalogue_s"] = time.perf_counter() - t0
+
+    # Poses and camera.
+    t0 = time.perf_counter()
+    pose_info: dict[str, Any] = {"source": config.poses.source}
+    if config.poses.source == "orbit":
+        table, camera, extra = _orbit_poses(config, out, progress)
+        pose_info.update(extra)
+    else:
+        count = config.poses.count if config.limit is None else min(config.poses.count, config.limit)
+        table = sample_random_poses(config.poses.random, count, np.random.default_rng([int(config.seed), 0xA11CE]))
+        camera = Camera.from_fov(config.camera.width_px, config.camera.height_px, config.camera.fov_deg)
+    if config.limit is not None and table.num_rows > config.limit:
+        table = table.slice(0, config.limit)
+    poses = poses_from_table(table, source="poses")
+    atomic_write_table(out / "poses.parquet", table)
+    atomic_write_json(out / "camera.json", camera.to_dict())
+    timings["poses_s"] = time.perf_counter() - t0
+
+    # Images.
+    render_result = render_poses(poses, camera, str(catalogue_used), str(out), config.render, force=force,
+                                 workers=workers, use_ray=use_ray, dem=config.catalogue.dem, progress=progress)
+    timings["render_s"] = render_result.wall_s
+
+    # Ground truth (the images just written are checked like external ones).
+    t0 = time.perf_counter()
+    terrain = load_terrain(str(catalogue_used), dem=config.catalogue.dem) if config.masks.check_terrain_occlusion else None
+    masks = write_ground_truth(out, poses, camera, catalogue, config.masks, terrain=terrain,
+                               images_dir=out / "images", progress=progress)
+    timings["masks_s"] = time.perf_counter() - t0
+
+    kept_ids = np.array(sorted(set(poses.image_id.tolist()) - set(masks.skipped_images)), dtype=np.int64)
+    split = make_split(kept_ids, config.split, config.seed)
+    atomic_write_json(out / "split.json", split)
+    timings["total_s"] = time.perf_counter() - started
+    manifest = build_manifest(
+        "datagen dataset", config=to_mapping(config), seeds={"dataset": config.seed, "render": config.render.seed},
+        inputs={"config": config_path} if config_path is not None else None,
+        counts={"images": len(poses), "rendered": render_result.rendered,
+                "kept_existing_images": render_result.skipped_existing, "render_failed": len(render_result.failed),
+                "annotated_images": masks.n_images, "annotations": masks.n_annotations,
+                "split": {k: len(v) for k, v in split.items()}},
+        catalogue={"origin": catalogue_origin, "path": str(catalogue_used), "craters": len(catalogue)},
+        poses=pose_info, camera=camera.to_dict(), ground_truth_rejections=masks.rejected,
+        skipped_images={str(k): v for k, v in masks.skipped_images.items()},
+        render_seconds_per_image=render_result.seconds_per_image, timings_s=timings,
+        frames={"poses": "MOON_FIXED", "camera": "OpenCV: +z boresight, +x right, +y down"},
+    )
+    atomic_write_json(out / "manifest.json", manifest)
+    return manifest

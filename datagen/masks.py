@@ -1,0 +1,390 @@
+"""``datagen masks``: ground-truth image ellipses and COCO instance masks from poses and a catalogue.
+
+Only the poses, the camera and the catalogue are needed (and the terrain, for the line-of-sight
+test), so the same ground truth serves images from ``datagen render`` or from an external
+renderer (PANGU, Blender) for the same poses.
+
+Per image (STELLA paper, section "Crater catalogue": craters are projected with the true pose;
+the filters follow the idea of the paper's supplementary material, each a :class:`MaskConfig`
+value):
+
+1. candidates: craters whose centre direction lies inside the camera's view cone (plus a margin)
+   on the visible side of the Moon;
+2. :func:`stella.geometry.project_craters` (the same projection every stage uses): drops craters
+   behind the camera, whose rim plane faces away, beyond the limb, or not imaged as an ellipse;
+3. semi-minor axis >= ``min_b_px``; axis ratio a/b <= ``max_axis_ratio``;
+4. fraction of the 3D rim (``rim_points`` samples) that projects inside the image
+   >= ``min_rim_fraction_in_image``;
+5. emission angle (crater normal to camera) <= ``max_emission_angle_deg``;
+6. line of sight: at least ``min_unoccluded_fraction`` of ``occlusion_rim_points`` rim points
+   are not hidden by terrain between them and the camera.
+
+Outputs (CONVENTIONS.md): ``gt_ellipses.parquet`` (``image_id, crater_id, x_px, y_px, a_px, b_px,
+theta_rad``) and ``annotations.json`` (COCO instance segmentation, one category ``crater``,
+compressed RLE masks from pycocotools, ``bbox`` and ``area`` of the mask, and per annotation the
+extra keys ``crater_id`` and ``ellipse`` = ``{"x_px", "y_px", "a_px", "b_px", "theta_rad"}``).
+A pixel (u, v) (centres at integers) is inside when ``[u v 1] A [u v 1]^T < 0`` for the
+ellipse's conic ``A``; the image file names are ``images/{image_id:06d}.png``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import pyarrow as pa
+from tqdm import tqdm
+
+from stella.errors import ConfigError, InputError
+from stella.geometry import (
+    MOON_RADIUS_M,
+    REASON_NAMES,
+    Camera,
+    ellipse_to_conic,
+    project_craters,
+    project_points,
+    rim_points_moon,
+)
+from stella.io import atomic_write_json, atomic_write_table
+
+from datagen.random_poses import PoseSet
+from datagen.terrain_sampling import line_of_sight_clear
+
+GT_COLUMNS = ("image_id", "crater_id", "x_px", "y_px", "a_px", "b_px", "theta_rad")
+COCO_CATEGORY = {"id": 1, "name": "crater", "supercategory": "landform"}
+
+#: Rejection reasons counted in the manifest, after those of :data:`stella.geometry.REASON_NAMES`.
+REJECT_OUTSIDE_VIEW = "outside-view-cone"
+REJECT_SMALL = "semi-minor-axis-below-min"
+REJECT_RATIO = "axis-ratio-above-max"
+REJECT_RIM_OUTSIDE = "rim-fraction-in-image-below-min"
+REJECT_EMISSION = "emission-angle-above-max"
+REJECT_OCCLUDED = "hidden-by-terrain"
+REJECT_EMPTY_MASK = "empty-mask"
+
+
+@dataclass(frozen=True)
+class MaskConfig:
+    """Ground-truth filters (module docstring); pixels, degrees, metres."""
+
+    min_b_px: float = 3.0
+    max_axis_ratio: float = 4.0
+    min_rim_fraction_in_image: float = 0.5
+    max_emission_angle_deg: float = 85.0
+    exclude_beyond_limb: bool = True
+    check_terrain_occlusion: bool = True
+    min_unoccluded_fraction: float = 0.5
+    occlusion_rim_points: int = 8
+    occlusion_samples: int = 32
+    occlusion_height_margin_m: float = 3000.0
+    rim_points: int = 64
+    #: Extra angle around the image's half-diagonal field of view for the candidate cone, degrees.
+    view_cone_margin_deg: float = 5.0
+
+    def validate(self) -> None:
+        checks = [
+            ("min_b_px", self.min_b_px >= 0),
+            ("max_axis_ratio", self.max_axis_ratio >= 1),
+            ("min_rim_fraction_in_image", 0 <= self.min_rim_fraction_in_image <= 1),
+            ("max_emission_angle_deg", 0 < self.max_emission_angle_deg <= 90),
+            ("min_unoccluded_fraction", 0 <= self.min_unoccluded_fraction <= 1),
+            ("occlusion_rim_points", self.occlusion_rim_points >= 1),
+            ("occlusion_samples", self.occlusion_samples >= 1),
+            ("occlusion_height_margin_m", self.occlusion_height_margin_m >= 0),
+            ("rim_points", self.rim_points >= 8),
+            ("view_cone_margin_deg", 0 <= self.view_cone_margin_deg < 90),
+        ]
+        for name, ok in checks:
+            if not ok:
+                raise ConfigError(f"field 'masks.{name}' value {getattr(self, name)!r} is out of range")
+
+
+@dataclass(frozen=True)
+class CatalogueView:
+    """The catalogue columns ground truth needs (numpy, SI), with unit centre directions."""
+
+    crater_id: np.ndarray
+    centres_moon: np.ndarray
+    a_m: np.ndarray
+    b_m: np.ndarray
+    theta_rad: np.ndarray
+    centres_unit: np.ndarray
+
+    @classmethod
+    def from_arrays(cls, crater_id, centres_moon, a_m, b_m, theta_rad) -> "CatalogueView":
+        centres = np.asarray(centres_moon, dtype=float).reshape(-1, 3)
+        return cls(np.asarray(crater_id, dtype=np.int64), centres, np.asarray(a_m, dtype=float),
+                   np.asarray(b_m, dtype=float), np.asarray(theta_rad, dtype=float),
+                   centres / np.linalg.norm(centres, axis=1, keepdims=True))
+
+    @classmethod
+    def from_table(cls, table: pa.Table) -> "CatalogueView":
+        from catalogue_tools.schema import catalogue_arrays
+
+        arr = catalogue_arrays(table)
+        return cls.from_arrays(arr.crater_id, arr.centres_moon, arr.a_m, arr.b_m, arr.theta_rad)
+
+    def __len__(self) -> int:
+        return int(self.crater_id.shape[0])
+
+
+@dataclass(frozen=True)
+class ImageTruth:
+    """Ground truth of one image: K craters, ellipses (K, 5) and rejection counts."""
+
+    crater_id: np.ndarray
+    ellipses: np.ndarray
+    rejected: dict[str, int]
+
+
+def _count(rejected: dict[str, int], name: str, n: int) -> None:
+    if n:
+        rejected[name] = rejected.get(name, 0) + int(n)
+
+
+def view_cone_candidates(catalogue: CatalogueView, position_moon: np.ndarray, R_moon_from_cam: np.ndarray,
+                         camera: Camera, margin_deg: float) -> np.ndarray:
+    """Indices of craters whose centre is on the visible side of the Moon and inside the widened view cone."""
+    r = np.asarray(position_moon, dtype=float)
+    boresight = np.asarray(R_moon_from_cam, dtype=float)[:, 2]
+    half = min(camera.half_diagonal_fov_rad + math.radians(margin_deg), math.radians(89.9))
+    # Facing side: the camera is above each centre's horizon plane on the sphere (with slack).
+    facing = catalogue.centres_unit @ r > MOON_RADIUS_M * 0.98
+    to_centre = catalogue.centres_moon - r
+    dist = np.linalg.norm(to_centre, axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cos_angle = (to_centre @ boresight) / dist
+    # A crater of radius a subtends up to asin(a / dist) more than its centre direction.
+    slack = np.arcsin(np.clip(catalogue.a_m / np.maximum(dist, 1.0), 0.0, 1.0))
+    inside = np.arccos(np.clip(cos_angle, -1.0, 1.0)) <= half + slack
+    return np.flatnonzero(facing & inside)
+
+
+def image_ground_truth(catalogue: CatalogueView, position_moon: np.ndarray, R_moon_from_cam: np.ndarray,
+                       camera: Camera, config: MaskConfig, terrain: Any = None) -> ImageTruth:
+    """Visible craters of one pose and their image ellipses (module docstring, steps 1-6).
+
+    Returns craters in increasing ``crater_id`` order.
+    """
+    r = np.asarray(position_moon, dtype=float).reshape(3)
+    R = np.asarray(R_moon_from_cam, dtype=float).reshape(3, 3)
+    rejected: dict[str, int] = {}
+    idx = view_cone_candidates(catalogue, r, R, camera, config.view_cone_margin_deg)
+    _count(rejected, REJECT_OUTSIDE_VIEW, len(catalogue) - idx.size)
+    empty = ImageTruth(np.zeros(0, np.int64), np.zeros((0, 5)), rejected)
+    if idx.size == 0:
+        return empty
+    limb_radius = MOON_RADIUS_M if config.exclude_beyond_limb else 0.0
+    proj = project_craters(catalogue.centres_moon[idx], catalogue.a_m[idx], catalogue.b_m[idx],
+                           catalogue.theta_rad[idx], r, R, camera, moon_radius_m=limb_radius)
+    for code, name in REASON_NAMES.items():
+        if name != "visible":
+            _count(rejected, name, int(np.sum(proj.reason == code)))
+    keep = proj.visible
+    ell = proj.ellipses
+    with np.errstate(invalid="ignore"):
+        small = keep & (ell[:, 3] < config.min_b_px)
+        _count(rejected, REJECT_SMALL, int(small.sum()))
+        keep &= ~small
+        ratio = keep & (ell[:, 2] > config.max_axis_ratio * ell[:, 3])
+        _count(rejected, REJECT_RATIO, int(ratio.sum()))
+        keep &= ~ratio
+    sel = np.flatnonzero(keep)
+    if sel.size:
+        rim = rim_points_moon(catalogue.centres_moon[idx[sel]], catalogue.a_m[idx[sel]], catalogue.b_m[idx[sel]],
+                              catalogue.theta_rad[idx[sel]], n_points=config.rim_points)
+        px, depth = project_points(rim.reshape(-1, 3), r, R, camera)
+        px = px.reshape(sel.size, config.rim_points, 2)
+        depth = depth.reshape(sel.size, config.rim_points)
+        with np.errstate(invalid="ignore"):
+            inside = ((depth > 0) & (px[..., 0] >= -0.5) & (px[..., 0] <= camera.width_px - 0.5)
+                      & (px[..., 1] >= -0.5) & (px[..., 1] <= camera.height_px - 0.5))
+        low = inside.mean(axis=1) < config.min_rim_fraction_in_image
+        _count(rejected, REJECT_RIM_OUTSIDE, int(low.sum()))
+        keep[sel[low]] = False
+    sel = np.flatnonzero(keep)
+    if sel.size:
+        up = catalogue.centres_unit[idx[sel]]
+        to_cam = r - catalogue.centres_moon[idx[sel]]
+        cos_emission = np.sum(up * to_cam, axis=1) / np.linalg.norm(to_cam, axis=1)
+        steep = cos_emission < math.cos(math.radians(config.max_emission_angle_deg))
+        _count(rejected, REJECT_EMISSION, int(steep.sum()))
+        keep[sel[steep]] = False
+    sel = np.flatnonzero(keep)
+    if sel.size and config.check_terrain_occlusion and terrain is not None:
+        k = config.occlusion_rim_points
+        rim = rim_points_moon(catalogue.centres_moon[idx[sel]], catalogue.a_m[idx[sel]], catalogue.b_m[idx[sel]],
+                              catalogue.theta_rad[idx[sel]], n_points=k)
+        clear = line_of_sight_clear(terrain, rim.reshape(-1, 3), r, n_samples=config.occlusion_samples,
+                                    height_margin_m=config.occlusion_height_margin_m,
+                                    start_offset_m=float(np.clip(0.1 * np.min(catalogue.b_m[idx[sel]]), 5.0, 100.0)))
+        hidden = clear.reshape(sel.size, k).mean(axis=1) < config.min_unoccluded_fraction
+        _count(rejected, REJECT_OCCLUDED, int(hidden.sum()))
+        keep[sel[hidden]] = False
+    sel = np.flatnonzero(keep)
+    ids = catalogue.crater_id[idx[sel]]
+    order = np.argsort(ids, kind="stable")
+    return ImageTruth(ids[order], ell[sel[order]], rejected)
+
+
+# ----------------------------------------------------------------------------------------------
+# masks and COCO
+# ----------------------------------------------------------------------------------------------
+
+def ellipse_bbox_px(ellipse: np.ndarray) -> tuple[float, float, float, float]:
+    """Axis-aligned extent (x_min, x_max, y_min, y_max) of an ellipse, pixels."""
+    x, y, a, b, t = (float(v) for v in ellipse)
+    hx = math.sqrt((a * math.cos(t)) ** 2 + (b * math.sin(t)) ** 2)
+    hy = math.sqrt((a * math.sin(t)) ** 2 + (b * math.cos(t)) ** 2)
+    return x - hx, x + hx, y - hy, y + hy
+
+
+def rasterize_ellipse(ellipse: np.ndarray, width_px: int, height_px: int) -> np.ndarray:
+    """Binary mask (H, W) uint8 of the pixels whose centres (integer coordinates) lie inside the ellipse."""
+    mask = np.zeros((height_px, width_px), dtype=np.uint8)
+    x0, x1, y0, y1 = ellipse_bbox_px(ellipse)
+    c0, c1 = max(int(math.ceil(x0)), 0), min(int(math.floor(x1)), width_px - 1)
+    r0, r1 = max(int(math.ceil(y0)), 0), min(int(math.floor(y1)), height_px - 1)
+    if c1 < c0 or r1 < r0:
+        return mask
+    A = ellipse_to_conic(np.asarray(ellipse, dtype=float))
+    u = np.arange(c0, c1 + 1, dtype=float)[None, :]
+    v = np.arange(r0, r1 + 1, dtype=float)[:, None]
+    q = (A[0, 0] * u * u + 2 * A[0, 1] * u * v + A[1, 1] * v * v + 2 * A[0, 2] * u + 2 * A[1, 2] * v + A[2, 2])
+    mask[r0:r1 + 1, c0:c1 + 1] = q < 0
+    return mask
+
+
+def ellipse_record(ellipse: np.ndarray) -> dict[str, float]:
+    """The ``ellipse`` key of a COCO annotation."""
+    return {name: float(v) for name, v in zip(("x_px", "y_px", "a_px", "b_px", "theta_rad"), ellipse)}
+
+
+def coco_annotations_for_image(image_id: int, crater_id: np.ndarray, ellipses: np.ndarray, camera: Camera,
+                               first_annotation_id: int) -> tuple[list[dict[str, Any]], np.ndarray]:
+    """COCO annotations of one image; returns them and a (K,) bool of the craters kept (non-empty masks)."""
+    from pycocotools import mask as mask_utils
+
+    annotations = []
+    kept = np.zeros(len(crater_id), dtype=bool)
+    next_id = first_annotation_id
+    for k, (cid, ell) in enumerate(zip(crater_id, ellipses)):
+        mask = rasterize_ellipse(ell, camera.width_px, camera.height_px)
+        if not mask.any():
+            continue
+        rle = mask_utils.encode(np.asfortranarray(mask))
+        area = float(mask_utils.area(rle))
+        bbox = [float(v) for v in mask_utils.toBbox(rle)]
+        counts = rle["counts"].decode("ascii") if isinstance(rle["counts"], bytes) else rle["counts"]
+        annotations.append({"id": next_id, "image_id": int(image_id), "category_id": COCO_CATEGORY["id"],
+                            "segmentation": {"size": [camera.height_px, camera.width_px], "counts": counts},
+                            "area": area, "bbox": bbox, "iscrowd": 0, "crater_id": int(cid),
+                            "ellipse": ellipse_record(ell)})
+        kept[k] = True
+        next_id += 1
+    return annotations, kept
+
+
+def image_file_name(image_id: int) -> str:
+    """``images/{image_id:06d}.png`` (CONVENTIONS.md), relative to the dataset folder."""
+    return f"images/{int(image_id):06d}.png"
+
+
+def check_image_file(path: Path, camera: Camera) -> str | None:
+    """None if ``path`` is a readable greyscale image of the camera's size, else the problem (one line)."""
+    import cv2
+
+    if not path.is_file():
+        return "missing"
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        return "not a readable image"
+    if image.shape[:2] != (camera.height_px, camera.width_px):
+        return f"size {image.shape[1]}x{image.shape[0]} px, camera.json says {camera.width_px}x{camera.height_px}"
+    return None
+
+
+@dataclass(frozen=True)
+class MaskResult:
+    """What :func:`write_ground_truth` wrote."""
+
+    n_images: int
+    n_annotations: int
+    skipped_images: dict[int, str]
+    rejected: dict[str, int]
+    runtime_s: float
+
+
+def write_ground_truth(out_dir: str | Path, poses: PoseSet, camera: Camera, catalogue: CatalogueView,
+                       config: MaskConfig, terrain: Any = None, images_dir: str | Path | None = None,
+                       progress: bool = True, warn: Callable[[str], None] | None = None) -> MaskResult:
+    """Project the catalogue for every pose and write ``gt_ellipses.parquet`` and ``annotations.json``.
+
+    Parameters
+    ----------
+    out_dir : dataset folder.
+    poses, camera, catalogue : the true poses, intrinsics and craters.
+    config : the filters.
+    terrain : height model for the line-of-sight test (None: the test is skipped).
+    images_dir : when given and present, every pose's image must exist there, decode, and have
+        the camera's size; poses whose image is missing or corrupt are reported by file name
+        through ``warn`` and left out of both files. None: ground truth for every pose.
+    """
+    started = time.perf_counter()
+    out = Path(out_dir)
+    warn = warn or (lambda message: tqdm.write(message))
+    skipped: dict[int, str] = {}
+    check = images_dir is not None and Path(images_dir).is_dir()
+    gt: dict[str, list] = {name: [] for name in GT_COLUMNS}
+    images, annotations = [], []
+    rejected: dict[str, int] = {}
+    for row in tqdm(range(len(poses)), desc="masks", unit="image", disable=not progress):
+        image_id = int(poses.image_id[row])
+        if check:
+            path = Path(images_dir) / f"{image_id:06d}.png"
+            problem = check_image_file(path, camera)
+            if problem is not None:
+                skipped[image_id] = problem
+                warn(f"warning: {path}: {problem}; image skipped")
+                continue
+        truth = image_ground_truth(catalogue, poses.position_moon[row], poses.R_moon_from_cam[row], camera,
+                                   config, terrain)
+        for name, n in truth.rejected.items():
+            rejected[name] = rejected.get(name, 0) + n
+        anns, kept = coco_annotations_for_image(image_id, truth.crater_id, truth.ellipses, camera,
+                                                first_annotation_id=len(annotations) + 1)
+        _count(rejected, REJECT_EMPTY_MASK, int((~kept).sum()))
+        annotations.extend(anns)
+        images.append({"id": image_id, "file_name": image_file_name(image_id),
+                       "width": camera.width_px, "height": camera.height_px})
+        ell = truth.ellipses[kept]
+        gt["image_id"].append(np.full(int(kept.sum()), image_id, dtype=np.int64))
+        gt["crater_id"].append(truth.crater_id[kept])
+        for j, name in enumerate(GT_COLUMNS[2:]):
+            gt[name].append(ell[:, j])
+    table = pa.table({name: pa.array(np.concatenate(gt[name]) if gt[name] else np.zeros(0),
+                                     pa.int64() if name in ("image_id", "crater_id") else pa.float64())
+                      for name in GT_COLUMNS})
+    atomic_write_table(out / "gt_ellipses.parquet", table)
+    coco = {"info": {"description": "STELLA crater ground truth (datagen masks)",
+                     "ellipse_convention": "x_px, y_px: centre (pixel centres at integers); a_px >= b_px: "
+                                           "semi-axes; theta_rad in [0, pi) from +x towards +y"},
+            "licenses": [], "images": images, "annotations": annotations, "categories": [COCO_CATEGORY]}
+    atomic_write_json(out / "annotations.json", coco)
+    return MaskResult(n_images=len(images), n_annotations=len(annotations), skipped_images=skipped,
+                      rejected=rejected, runtime_s=time.perf_counter() - started)
+
+
+def read_catalogue_view(path: str | Path) -> tuple[CatalogueView, pa.Table]:
+    """Load a ``catalogue.parquet`` (validated by :func:`catalogue_tools.schema.load_catalogue`)."""
+    from catalogue_tools.schema import load_catalogue
+
+    table = load_catalogue(path)
+    if table.num_rows == 0:
+        raise InputError(f"{path}: the catalogue has no craters")
+    return CatalogueView.from_table(table), table
+

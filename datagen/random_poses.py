@@ -1,0 +1,259 @@
+"""Camera poses as data: reading ``poses.parquet`` / ``camera.json``, and the CRESENT+-like sampler.
+
+CRESENT+ (McLeod et al. 2025; STELLA paper, section "CRESENT+") was rendered at 100 km
+altitude, off-nadir angles 20-65 deg in 5 deg steps, over random locations, under well-lit
+Sun angles. :func:`sample_random_poses` draws poses of that kind: a uniform random
+sub-spacecraft point (optionally inside a latitude/longitude box), a random heading, the
+nominal forward-looking attitude of :func:`stella.geometry.nominal_attitude`, and a Sun
+direction whose solar angle at the boresight ground point (paper eq. "solar angle") lies in a
+configured range, at a random azimuth. Random poses have no orbit, so their epochs are nominal
+(``epoch_utc`` = a base epoch + ``image_id`` seconds); the Sun is drawn, not computed.
+
+The pose table has the columns of ``datagen orbit`` (CONVENTIONS.md):
+``image_id, epoch_utc, et_s, x_m, y_m, z_m, qw, qx, qy, qz, sun_x, sun_y, sun_z,
+solar_angle_deg, off_nadir_deg, altitude_m``.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from stella.errors import ConfigError, InputError
+from stella.geometry import (
+    MOON_RADIUS_M,
+    Camera,
+    boresight_sphere_intersection,
+    local_enu_frame,
+    matrix_to_quaternion,
+    nominal_attitude,
+    quaternion_to_matrix,
+)
+from stella.io import read_json, read_table
+
+POSE_COLUMNS = ("image_id", "epoch_utc", "et_s", "x_m", "y_m", "z_m", "qw", "qx", "qy", "qz",
+                "sun_x", "sun_y", "sun_z", "solar_angle_deg", "off_nadir_deg", "altitude_m")
+#: Columns a renderer or ``datagen masks`` needs; the rest are informative.
+REQUIRED_POSE_COLUMNS = ("image_id", "x_m", "y_m", "z_m", "qw", "qx", "qy", "qz")
+SUN_COLUMNS = ("sun_x", "sun_y", "sun_z")
+
+#: Nominal epoch of random poses; TDB - UTC = 69.184 s in 2025 (37 leap seconds + 32.184 s).
+RANDOM_BASE_EPOCH_UTC = "2025-01-01T00:00:00"
+_J2000_UTC = _dt.datetime(2000, 1, 1, 11, 58, 55, 816000)
+_TDB_MINUS_UTC_2025_S = 69.184
+
+
+@dataclass(frozen=True)
+class PoseSet:
+    """N camera poses (CONVENTIONS.md "Camera and pose"), numpy arrays in SI units.
+
+    Attributes
+    ----------
+    image_id : (N,) int64.
+    position_moon : (N, 3) camera centres, m, ``MOON_FIXED``.
+    R_moon_from_cam : (N, 3, 3) attitudes.
+    sun_moon : (N, 3) unit Sun directions in ``MOON_FIXED`` (NaN when the table has none).
+    table : the table the poses came from (all columns, for copying into a dataset).
+    """
+
+    image_id: np.ndarray
+    position_moon: np.ndarray
+    R_moon_from_cam: np.ndarray
+    sun_moon: np.ndarray
+    table: pa.Table
+
+    def __len__(self) -> int:
+        return int(self.image_id.shape[0])
+
+    def index_of(self, image_id: int) -> int:
+        """Row of ``image_id``; :class:`InputError` when absent."""
+        hits = np.flatnonzero(self.image_id == int(image_id))
+        if hits.size == 0:
+            raise InputError(f"poses: no pose with image_id {int(image_id)}")
+        return int(hits[0])
+
+    def take(self, rows: np.ndarray) -> "PoseSet":
+        """The poses at ``rows`` (a subset, in that order)."""
+        rows = np.asarray(rows, dtype=np.int64)
+        return PoseSet(self.image_id[rows], self.position_moon[rows], self.R_moon_from_cam[rows],
+                       self.sun_moon[rows], self.table.take(pa.array(rows)))
+
+
+def poses_from_table(table: pa.Table, source: str | Path = "poses") -> PoseSet:
+    """Validate a pose table and convert it to a :class:`PoseSet` (errors name file, column, row, value)."""
+    for name in REQUIRED_POSE_COLUMNS:
+        if name not in table.column_names:
+            raise InputError(f"{source}: missing column '{name}'")
+
+    def column(name: str, allow_nan: bool = False) -> np.ndarray:
+        try:
+            values = np.asarray(table[name].to_numpy(zero_copy_only=False), dtype=float)
+        except (TypeError, ValueError, pa.ArrowInvalid):
+            raise InputError(f"{source}: column '{name}' has type {table[name].type}, expected float64") from None
+        bad = ~np.isfinite(values) & ~(allow_nan & np.isnan(values))
+        if bad.any():
+            row = int(np.flatnonzero(bad)[0])
+            raise InputError(f"{source}: column '{name}', row {row}: value {float(values[row])!r} "
+                             "is not a finite number")
+        return values
+
+    image_id = np.asarray(table["image_id"].to_numpy(zero_copy_only=False))
+    if not np.issubdtype(image_id.dtype, np.integer):
+        raise InputError(f"{source}: column 'image_id' has type {table['image_id'].type}, expected int64")
+    image_id = image_id.astype(np.int64)
+    if np.unique(image_id).size != image_id.size:
+        dup = int(image_id[np.flatnonzero(np.diff(np.sort(image_id)) == 0)[0]])
+        raise InputError(f"{source}: column 'image_id': value {dup} appears more than once")
+    if (image_id < 0).any():
+        row = int(np.flatnonzero(image_id < 0)[0])
+        raise InputError(f"{source}: column 'image_id', row {row}: value {int(image_id[row])} is negative")
+    position = np.column_stack([column("x_m"), column("y_m"), column("z_m")]) if len(table) else np.zeros((0, 3))
+    q = np.column_stack([column(c) for c in ("qw", "qx", "qy", "qz")]) if len(table) else np.zeros((0, 4))
+    norm = np.linalg.norm(q, axis=1)
+    bad = np.abs(norm - 1.0) > 1e-6
+    if bad.any():
+        row = int(np.flatnonzero(bad)[0])
+        raise InputError(f"{source}: columns 'qw..qz', row {row}: quaternion norm {norm[row]:.9f} is not 1")
+    R = quaternion_to_matrix(q / norm[:, None]).reshape(-1, 3, 3)
+    if all(name in table.column_names for name in SUN_COLUMNS):
+        # NaN marks an unknown Sun (poses for ground truth only); rendering such a pose fails.
+        sun = np.column_stack([column(c, allow_nan=True) for c in SUN_COLUMNS]) if len(table) else np.zeros((0, 3))
+        sun_norm = np.linalg.norm(sun, axis=1)
+        bad = (np.abs(sun_norm - 1.0) > 1e-3) & ~np.isnan(sun_norm)
+        if bad.any():
+            row = int(np.flatnonzero(bad)[0])
+            raise InputError(f"{source}: columns 'sun_x..sun_z', row {row}: not a unit vector (norm {sun_norm[row]:.6f})")
+        sun = sun / sun_norm[:, None]
+    else:
+        sun = np.full((len(table), 3), np.nan)
+    return PoseSet(image_id, position, R, sun, table)
+
+
+def read_poses(path: str | Path) -> PoseSet:
+    """Read and validate a ``poses.parquet``."""
+    return poses_from_table(read_table(path), source=path)
+
+
+def read_camera(path: str | Path) -> Camera:
+    """Read a ``camera.json`` (intrinsics; CONVENTIONS.md)."""
+    return Camera.from_dict(read_json(path), source=str(path))
+
+
+# ----------------------------------------------------------------------------------------------
+# CRESENT+-like sampler
+# ----------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class RandomPoseConfig:
+    """CRESENT+-like pose sampler (module docstring). Angles in degrees, as people type them."""
+
+    altitude_km: float = 100.0
+    off_nadir_deg: tuple[float, ...] = (20.0, 25.0, 30.0, 35.0, 40.0, 45.0, 50.0, 55.0, 60.0, 65.0)
+    solar_angle_range_deg: tuple[float, float] = (20.0, 60.0)
+    #: (lat_min, lat_max, lon_min, lon_max) of the sub-spacecraft point, or None: the whole Moon.
+    region_deg: tuple[float, float, float, float] | None = None
+    #: Keep the sub-spacecraft point within this |latitude| (the nominal attitude needs a heading).
+    max_abs_lat_deg: float = 85.0
+
+    def validate(self) -> None:
+        if not (math.isfinite(self.altitude_km) and self.altitude_km > 0):
+            raise ConfigError(f"field 'poses.random.altitude_km' value {self.altitude_km!r}: must be positive")
+        if not self.off_nadir_deg or any(not 0.0 <= a < 90.0 for a in self.off_nadir_deg):
+            raise ConfigError(f"field 'poses.random.off_nadir_deg' value {list(self.off_nadir_deg)!r}: "
+                              "needs one or more angles in [0, 90)")
+        lo, hi = self.solar_angle_range_deg if len(self.solar_angle_range_deg) == 2 else (None, None)
+        if lo is None or not 0.0 <= lo <= hi < 90.0:
+            raise ConfigError(f"field 'poses.random.solar_angle_range_deg' value {list(self.solar_angle_range_deg)!r}: "
+                              "needs [min, max] with 0 <= min <= max < 90")
+        if self.region_deg is not None:
+            if len(self.region_deg) != 4 or not -90 <= self.region_deg[0] < self.region_deg[1] <= 90:
+                raise ConfigError(f"field 'poses.random.region_deg' value {self.region_deg!r}: "
+                                  "needs [lat_min, lat_max, lon_min, lon_max] with lat_min < lat_max")
+
+
+def _utc_plus_seconds(base_utc: str, seconds: np.ndarray) -> tuple[list[str], np.ndarray]:
+    base = _dt.datetime.fromisoformat(base_utc)
+    stamps = [(base + _dt.timedelta(seconds=float(s))).strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3] for s in seconds]
+    et = np.array([(base - _J2000_UTC).total_seconds() + _TDB_MINUS_UTC_2025_S + float(s) for s in seconds])
+    return stamps, et
+
+
+def sample_random_poses(config: RandomPoseConfig, n_poses: int, rng: np.random.Generator,
+                        first_image_id: int = 0) -> pa.Table:
+    """Draw ``n_poses`` CRESENT+-like poses; returns a ``poses.parquet`` table (columns :data:`POSE_COLUMNS`).
+
+    The off-nadir angles cycle through ``config.off_nadir_deg`` (so every angle is equally
+    represented, as in CRESENT+); location, heading and Sun are drawn from ``rng``.
+    """
+    if n_poses < 0:
+        raise ValueError(f"n_poses must be >= 0, got {n_poses!r}")
+    n = int(n_poses)
+    if config.region_deg is None:
+        lat_lo, lat_hi, lon_lo, lon_hi = -config.max_abs_lat_deg, config.max_abs_lat_deg, -180.0, 180.0
+    else:
+        lat_lo, lat_hi, lon_lo, lon_hi = config.region_deg
+        lat_lo, lat_hi = max(lat_lo, -config.max_abs_lat_deg), min(lat_hi, config.max_abs_lat_deg)
+        if lon_hi < lon_lo:
+            lon_hi += 360.0
+    # Uniform in area: uniform in sin(lat) and lon.
+    s_lo, s_hi = np.sin(np.radians(lat_lo)), np.sin(np.radians(lat_hi))
+    lat = np.degrees(np.arcsin(rng.uniform(s_lo, s_hi, n)))
+    lon = rng.uniform(lon_lo, lon_hi, n)
+    heading = rng.uniform(0.0, 2.0 * np.pi, n)
+    sun_azimuth = rng.uniform(0.0, 2.0 * np.pi, n)
+    solar = rng.uniform(*config.solar_angle_range_deg, n)
+    off_nadir = np.resize(np.asarray(config.off_nadir_deg, dtype=float), n)
+
+    lat_r, lon_r = np.radians(lat), np.radians(lon)
+    up = np.column_stack([np.cos(lat_r) * np.cos(lon_r), np.cos(lat_r) * np.sin(lon_r), np.sin(lat_r)])
+    frames = local_enu_frame(up) if n else np.zeros((0, 3, 3))
+    along = np.cos(heading)[:, None] * frames[:, :, 1] + np.sin(heading)[:, None] * frames[:, :, 0]
+    position = (MOON_RADIUS_M + 1000.0 * config.altitude_km) * up
+    R = nominal_attitude(position, along, np.radians(off_nadir)) if n else np.zeros((0, 3, 3))
+    ground, hit = boresight_sphere_intersection(position, R) if n else (np.zeros((0, 3)), np.zeros(0, bool))
+    if n and not hit.all():
+        raise ValueError("a sampled boresight misses the Moon; lower the off-nadir angles")
+    g_up = ground / np.linalg.norm(ground, axis=1, keepdims=True) if n else ground
+    g_frames = local_enu_frame(g_up) if n else np.zeros((0, 3, 3))
+    s_r = np.radians(solar)
+    horizontal = np.cos(sun_azimuth)[:, None] * g_frames[:, :, 0] + np.sin(sun_azimuth)[:, None] * g_frames[:, :, 1]
+    sun = np.cos(s_r)[:, None] * g_up + np.sin(s_r)[:, None] * horizontal
+    q = matrix_to_quaternion(R).reshape(-1, 4)
+    image_id = np.arange(first_image_id, first_image_id + n, dtype=np.int64)
+    stamps, et = _utc_plus_seconds(RANDOM_BASE_EPOCH_UTC, image_id.astype(float))
+    columns = {
+        "image_id": pa.array(image_id, pa.int64()), "epoch_utc": pa.array(stamps, pa.string()), "et_s": et,
+        "x_m": position[:, 0], "y_m": position[:, 1], "z_m": position[:, 2],
+        "qw": q[:, 0], "qx": q[:, 1], "qy": q[:, 2], "qz": q[:, 3],
+        "sun_x": sun[:, 0], "sun_y": sun[:, 1], "sun_z": sun[:, 2],
+        "solar_angle_deg": solar, "off_nadir_deg": off_nadir,
+        "altitude_m": np.full(n, 1000.0 * config.altitude_km),
+    }
+    return pa.table({name: columns[name] if isinstance(columns[name], pa.Array)
+                     else pa.array(np.ascontiguousarray(columns[name], dtype=np.float64), pa.float64())
+                     for name in POSE_COLUMNS})
+
+
+def pose_table_from_arrays(image_id: np.ndarray, position_moon: np.ndarray, R_moon_from_cam: np.ndarray,
+                           sun_moon: np.ndarray | None = None) -> pa.Table:
+    """A minimal ``poses.parquet`` table from arrays (tests, external tools). Informative columns are NaN."""
+    image_id = np.asarray(image_id, dtype=np.int64)
+    n = image_id.size
+    position = np.asarray(position_moon, dtype=float).reshape(n, 3)
+    q = matrix_to_quaternion(np.asarray(R_moon_from_cam, dtype=float).reshape(n, 3, 3)).reshape(n, 4)
+    sun = np.full((n, 3), np.nan) if sun_moon is None else np.asarray(sun_moon, dtype=float).reshape(n, 3)
+    stamps, et = _utc_plus_seconds(RANDOM_BASE_EPOCH_UTC, image_id.astype(float))
+    columns = {"image_id": pa.array(image_id, pa.int64()), "epoch_utc": pa.array(stamps, pa.string()), "et_s": et,
+               "x_m": position[:, 0], "y_m": position[:, 1], "z_m": position[:, 2],
+               "qw": q[:, 0], "qx": q[:, 1], "qy": q[:, 2], "qz": q[:, 3],
+               "sun_x": sun[:, 0], "sun_y": sun[:, 1], "sun_z": sun[:, 2],
+               "solar_angle_deg": np.full(n, np.nan), "off_nadir_deg": np.full(n, np.nan),
+               "altitude_m": np.linalg.norm(position, axis=1) - MOON_RADIUS_M}
+    return pa.table({name: columns[name] if isinstance(columns[name], pa.Array)
+                     else pa.array(np.ascontiguousarray(columns[name], dtype=np.float64), pa.float64())
+                     for name in POSE_COLUMNS})

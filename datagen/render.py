@@ -1,0 +1,711 @@
+"""The STELLA renderer: lunar images from a height field, a pose and the Sun (the only rendering module).
+
+What it draws (``datagen render``; the paper's images come from PANGU over LOLA DEMs, and
+STELLA ships this renderer so that ``pip`` alone builds a dataset):
+
+* **Terrain.** The height function of :class:`catalogue_tools.dem.Terrain` (base DEM plus the
+  catalogue's crater relief) is evaluated on demand on a *screen-space* grid: node (i, j) sits
+  where the ray through pixel (u, v) = (i - margin, j - margin) meets the 1737.4 km sphere (rays
+  that miss it use their point of closest approach, so the grid continues past the limb). The
+  grid therefore has the image's ground sample distance everywhere, foreshortening included,
+  and any 3D point maps to grid coordinates by projecting its radial footprint into the camera
+  (one perspective division). The surface is the sphere plus these heights (the Moon's curvature
+  is exact, not a flat tile). Heights are sampled every ``terrain_step_px`` pixels and
+  interpolated; procedural roughness (world-fixed 3D value noise, octaves down to ~2 pixels) is
+  added at every pixel so that images are not unnaturally clean.
+* **Visibility.** Each pixel's ray is marched against the height field by Lipschitz-bounded
+  sphere tracing (the step is the height gap over the largest slope the grid holds, so no step
+  can cross the surface; a relaxation factor > 1 takes longer steps and an overshoot is
+  bisected back). The march starts where the ray enters the shell of the highest terrain and
+  ends where it leaves the shell of the lowest, and runs only on unfinished rays.
+* **Shadows.** From each visible point a ray is marched towards the Sun the same way; it is lit
+  once it climbs above the highest terrain or leaves the grid.
+* **Reflectance.** Lunar-Lambert (McEwen 1991, 1996): ``I = A [2 L(alpha) mu0 / (mu0 + mu) +
+  (1 - L(alpha)) mu0]`` with incidence cosine ``mu0``, emission cosine ``mu`` and the phase term
+  ``L(alpha) = 1 - 0.019 alpha + 2.42e-4 alpha^2 - 1.46e-6 alpha^3`` (alpha in degrees), the
+  limb-darkening polynomial McEwen fitted to lunar photometry. Black sky.
+* **Sensor.** Optional Gaussian blur (PSF) and Gaussian read noise plus shot noise, seeded per
+  image; 8- or 16-bit greyscale PNG.
+
+Everything runs on torch tensors (float32, positions kept relative to the camera so that
+metre-level detail survives at lunar radii); the height function itself is numpy.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from stella.errors import ConfigError, InputError
+from stella.geometry import MOON_RADIUS_M, Camera
+
+from datagen.terrain_sampling import heights_at_unit
+
+#: Highest possible terrain for the "does the view see the Moon at all" test (Moon: +10.8 km).
+MAX_TERRAIN_HEIGHT_M = 12000.0
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    """Renderer settings (module docstring)."""
+
+    bit_depth: Literal[8, 16] = 8
+    #: Spacing of height-function samples, image pixels (interpolated in between).
+    terrain_step_px: int = 2
+    #: Grid border beyond the image, pixels (shadow casters and parallax just outside the frame).
+    grid_margin_px: int = 32
+    #: Procedural roughness: rms slope of each octave, and the number of octaves (finest ~2 px).
+    roughness_slope: float = 0.06
+    roughness_octaves: int = 4
+    #: Image brightness of a flat surface under a zenith Sun seen from above (0..1 of full scale).
+    brightness: float = 0.75
+    #: Albedo variation: amplitude of a smooth world-fixed noise (fraction of the albedo).
+    albedo_variation: float = 0.08
+    shadows: bool = True
+    #: Interpolate a global base DEM bicubically (no bilinear checkerboard in the shading).
+    smooth_dem: bool = True
+    #: Sphere-tracing step relaxation (1 = strictly safe; overshoots are bisected back).
+    relaxation: float = 1.6
+    max_steps: int = 160
+    #: Hit tolerance, pixels of ground sample distance.
+    tolerance_px: float = 0.2
+    blur_sigma_px: float = 0.0
+    #: Gaussian read noise and shot-noise scale, fractions of full scale.
+    read_noise: float = 0.0
+    shot_noise: float = 0.0
+    seed: int = 0
+
+    def validate(self) -> None:
+        checks = [
+            ("bit_depth", self.bit_depth in (8, 16)),
+            ("terrain_step_px", 1 <= self.terrain_step_px <= 16),
+            ("grid_margin_px", 0 <= self.grid_margin_px <= 1024),
+            ("roughness_slope", 0 <= self.roughness_slope <= 1),
+            ("roughness_octaves", 0 <= self.roughness_octaves <= 8),
+            ("brightness", 0 < self.brightness <= 10),
+            ("albedo_variation", 0 <= self.albedo_variation < 1),
+            ("relaxation", 1 <= self.relaxation <= 3),
+            ("max_steps", 8 <= self.max_steps <= 10000),
+            ("tolerance_px", 0 < self.tolerance_px <= 2),
+            ("blur_sigma_px", 0 <= self.blur_sigma_px <= 20),
+            ("read_noise", 0 <= self.read_noise <= 1),
+            ("shot_noise", 0 <= self.shot_noise <= 1),
+        ]
+        for name, ok in checks:
+            if not ok:
+                raise ConfigError(f"field 'render.{name}' value {getattr(self, name)!r} is out of range")
+
+
+@dataclass(frozen=True)
+class RenderResult:
+    """One rendered image and what the renderer knows about it.
+
+    Attributes
+    ----------
+    image : (H, W) float32 radiance scaled to [0, 1] of full scale (before quantisation).
+    hit : (H, W) bool, the pixel sees the surface.
+    shadow : (H, W) bool, the visible point is in cast or attached shadow.
+    range_m : (H, W) float32 distance from the camera to the visible point (inf: sky).
+    stats : timings (s) and march counters.
+    """
+
+    image: np.ndarray
+    hit: np.ndarray
+    shadow: np.ndarray
+    range_m: np.ndarray
+    stats: dict[str, float]
+
+
+# ----------------------------------------------------------------------------------------------
+# small helpers
+# ----------------------------------------------------------------------------------------------
+
+def _pixel_rays(camera: Camera, us: torch.Tensor, vs: torch.Tensor) -> torch.Tensor:
+    """Unit camera-frame rays (..., 3) through pixel coordinates (float64)."""
+    x = (us - camera.cx_px) / camera.fx_px
+    y = (vs - camera.cy_px) / camera.fy_px
+    rays = torch.stack([x, y, torch.ones_like(x)], dim=-1)
+    return rays / torch.linalg.norm(rays, dim=-1, keepdim=True)
+
+
+def _sphere_roots(origin: torch.Tensor, rays: torch.Tensor, radius: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Near and far roots of |origin + t ray| = radius (rays unit); and whether they exist."""
+    b = rays @ origin
+    c = float(origin @ origin) - radius * radius
+    disc = b * b - c
+    hit = disc >= 0
+    root = torch.sqrt(torch.clamp(disc, min=0.0))
+    return -b - root, -b + root, hit
+
+
+#: Value noise lives on a periodic lattice of NOISE_PERIOD^3 nodes per octave (period 64 wavelengths).
+NOISE_PERIOD = 64
+_NOISE_VOLUMES: dict[int, torch.Tensor] = {}
+
+
+def _noise_volume(seed: int) -> torch.Tensor:
+    """(1, 1, P+1, P+1, P+1) uniform values in [-1, 1], periodic (the last plane repeats the first)."""
+    volume = _NOISE_VOLUMES.get(seed)
+    if volume is None:
+        rng = np.random.default_rng([0x57E11A, int(seed)])
+        core = rng.uniform(-1.0, 1.0, (NOISE_PERIOD,) * 3).astype(np.float32)
+        wrapped = np.pad(core, ((0, 1), (0, 1), (0, 1)), mode="wrap")
+        volume = torch.as_tensor(wrapped)[None, None].contiguous()
+        _NOISE_VOLUMES[seed] = volume
+    return volume
+
+
+def value_noise(points_m: torch.Tensor, wavelength_m: float, seed: int) -> torch.Tensor:
+    """World-fixed 3D value noise in [-1, 1] at points (N, 3) in metres (``MOON_FIXED``).
+
+    Trilinear interpolation of pseudo-random values at the nodes of a cubic lattice of spacing
+    ``wavelength_m`` (periodic every ``NOISE_PERIOD`` nodes; each seed has its own values), so
+    the same point gives the same value in every image. One ``grid_sample`` call: fast.
+    """
+    lattice = torch.remainder(points_m.to(torch.float64) / wavelength_m, float(NOISE_PERIOD))
+    coords = (lattice * (2.0 / NOISE_PERIOD) - 1.0).to(torch.float32)
+    # grid_sample's 3D grid is (x, y, z) = (W, H, D) indices of the volume.
+    out = F.grid_sample(_noise_volume(seed), coords[None, None, None], mode="bilinear", padding_mode="border",
+                        align_corners=True)
+    return out.reshape(-1)
+
+
+def lunar_lambert(mu0: torch.Tensor, mu: torch.Tensor, phase_rad: torch.Tensor) -> torch.Tensor:
+    """Lunar-Lambert reflectance (McEwen 1991/1996), normalised to 1 at mu0 = mu = 1, alpha = 0.
+
+    ``2 L mu0 / (mu0 + mu) + (1 - L) mu0`` with ``L(alpha) = 1 - 0.019 a + 2.42e-4 a^2 - 1.46e-6 a^3``
+    (alpha in degrees, clipped to [0, 1]); zero where ``mu0 <= 0``.
+    """
+    a = torch.rad2deg(phase_rad)
+    L = torch.clamp(1.0 - 0.019 * a + 2.42e-4 * a * a - 1.46e-6 * a * a * a, 0.0, 1.0)
+    mu0c = torch.clamp(mu0, min=0.0)
+    muc = torch.clamp(mu, min=1e-3)
+    return 2.0 * L * mu0c / (mu0c + muc) + (1.0 - L) * mu0c
+
+
+# ----------------------------------------------------------------------------------------------
+# the screen-space height grid
+# ----------------------------------------------------------------------------------------------
+
+class _HeightGrid:
+    """Heights (and normals) on the screen-space grid, and the point -> grid lookup.
+
+    Every vector is in the camera frame, relative to the camera centre (``w = X - r``).
+    """
+
+    def __init__(self, camera: Camera, r_cam: np.ndarray, margin: int, heights: torch.Tensor,
+                 normals: torch.Tensor, lipschitz: float, h_min: float, h_max: float, ground_step_m: float) -> None:
+        self.camera = camera
+        self.margin = margin
+        self.ny, self.nx = heights.shape
+        self.heights = heights[None, None].contiguous()
+        self.normals = normals.permute(2, 0, 1)[None].contiguous()
+        self.r_cam = torch.as_tensor(r_cam, dtype=torch.float32)
+        self.r2 = float(r_cam @ r_cam)
+        self.c0 = float(r_cam @ r_cam - MOON_RADIUS_M ** 2)  # exact in float64, then one rounding
+        self.lipschitz = lipschitz
+        self.h_min, self.h_max = h_min, h_max
+        self.ground_step_m = ground_step_m
+        self.albedo: torch.Tensor | None = None
+
+    def locate(self, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """For points ``w`` (N, 3): height above the sphere, unit radial direction, grid coordinates
+        in [-1, 1] (N, 2) and whether the footprint is inside the grid."""
+        rw = w @ self.r_cam
+        ww = (w * w).sum(dim=1)
+        extra = 2.0 * rw + ww
+        norm = torch.sqrt(torch.clamp(self.r2 + extra, min=1.0))
+        rho = (self.c0 + extra) / (norm + MOON_RADIUS_M)
+        radial = (self.r_cam + w) / norm[:, None]
+        foot = (MOON_RADIUS_M / norm)[:, None] * w - (rho / norm)[:, None] * self.r_cam
+        z = foot[:, 2]
+        cam = self.camera
+        zsafe = torch.where(z > 1.0, z, torch.ones_like(z))
+        u = cam.fx_px * foot[:, 0] / zsafe + cam.cx_px
+        v = cam.fy_px * foot[:, 1] / zsafe + cam.cy_px
+        gx = (u + self.margin) * (2.0 / (self.nx - 1)) - 1.0
+        gy = (v + self.margin) * (2.0 / (self.ny - 1)) - 1.0
+        inside = (z > 1.0) & (gx >= -1.0) & (gx <= 1.0) & (gy >= -1.0) & (gy <= 1.0)
+        return rho, radial, torch.stack([gx, gy], dim=1), inside
+
+    def sample(self, field: torch.Tensor, grid_xy: torch.Tensor) -> torch.Tensor:
+        """Bilinear samples (N, C) of a (1, C, ny, nx) field at grid coordinates (N, 2)."""
+        out = F.grid_sample(field, grid_xy[None, None], mode="bilinear", padding_mode="border", align_corners=True)
+        return out[0, :, 0, :].T
+
+    def gap(self, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Height of points above the terrain (m), their radial direction, and footprint-in-grid."""
+        rho, radial, grid_xy, inside = self.locate(w)
+        h = self.sample(self.heights, grid_xy)[:, 0]
+        return rho - h, radial, inside
+
+
+def _build_grid(terrain: Any, camera: Camera, position_moon: np.ndarray, R_moon_from_cam: np.ndarray,
+                config: RenderConfig, stats: dict[str, float]) -> _HeightGrid | None:
+    """Sample the height function on the screen-space grid; None when the view misses the Moon."""
+    t_start = time.perf_counter()
+    R = np.asarray(R_moon_from_cam, dtype=float)
+    r = np.asarray(position_moon, dtype=float)
+    r_cam = R.T @ r
+    m = int(config.grid_margin_px)
+    step = int(config.terrain_step_px)
+    # Fine grid: one node per pixel (plus the margin), sized so coarse nodes are every `step`.
+    n_coarse_x = int(math.ceil((camera.width_px - 1 + 2 * m) / step)) + 1
+    n_coarse_y = int(math.ceil((camera.height_px - 1 + 2 * m) / step)) + 1
+    nx, ny = (n_coarse_x - 1) * step + 1, (n_coarse_y - 1) * step + 1
+    r_cam_t = torch.as_tensor(r_cam, dtype=torch.float64)
+
+    def footprints(us: torch.Tensor, vs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        rays = _pixel_rays(camera, us, vs)
+        flat = rays.reshape(-1, 3)
+        near, _, hit = _sphere_roots(r_cam_t, flat, MOON_RADIUS_M)
+        closest = -(flat @ r_cam_t)
+        t = torch.where(hit, near, torch.clamp(closest, min=0.0))
+        pts = r_cam_t + t[:, None] * flat
+        unit = pts / torch.linalg.norm(pts, dim=1, keepdim=True)
+        return unit.reshape(rays.shape), hit.reshape(rays.shape[:-1])
+
+    # Does any ray (with margin) meet the highest possible terrain?
+    edge_u = torch.tensor([-m, camera.width_px - 1 + m], dtype=torch.float64)
+    probe_u, probe_v = torch.meshgrid(torch.linspace(-m, camera.width_px - 1 + m, 33, dtype=torch.float64),
+                                      torch.linspace(-m, camera.height_px - 1 + m, 33, dtype=torch.float64),
+                                      indexing="xy")
+    del edge_u
+    _, _, probe_hit = _sphere_roots(r_cam_t, _pixel_rays(camera, probe_u, probe_v).reshape(-1, 3),
+                                    MOON_RADIUS_M + MAX_TERRAIN_HEIGHT_M)
+    if not bool(probe_hit.any()):
+        return None
+
+    cu = -m + step * torch.arange(n_coarse_x, dtype=torch.float64)
+    cv = -m + step * torch.arange(n_coarse_y, dtype=torch.float64)
+    cvv, cuu = torch.meshgrid(cv, cu, indexing="ij")
+    coarse_unit, _ = footprints(cuu, cvv)
+    coarse_moon = coarse_unit.reshape(-1, 3).numpy() @ R.T
+    t_terrain = time.perf_counter()
+    h = heights_at_unit(terrain, coarse_moon, smooth_dem=config.smooth_dem)
+    stats["terrain_s"] = time.perf_counter() - t_terrain
+    h = np.where(np.isfinite(h), h, 0.0).reshape(n_coarse_y, n_coarse_x)
+    heights = torch.as_tensor(h, dtype=torch.float32)
+    if step > 1:
+        heights = F.interpolate(heights[None, None], size=(ny, nx), mode="bilinear", align_corners=True)[0, 0]
+
+    fu = -m + torch.arange(nx, dtype=torch.float64)
+    fv = -m + torch.arange(ny, dtype=torch.float64)
+    fvv, fuu = torch.meshgrid(fv, fu, indexing="ij")
+    unit, hit = footprints(fuu, fvv)
+    t_rough = time.perf_counter()
+    if config.roughness_octaves > 0 and config.roughness_slope > 0:
+        # Octave wavelengths: powers of two of metres from ~2 pixels of ground distance upwards,
+        # so images of similar resolution share the same world-fixed roughness. Only the finest
+        # octave is evaluated at every pixel; the longer ones (>= 4 px) on the coarse grid, then
+        # interpolated.
+        gsd = float(np.linalg.norm(r) - MOON_RADIUS_M) / camera.fx_px
+        finest = 2.0 ** math.ceil(math.log2(max(2.0 * gsd, 1.0)))
+        R_t = torch.as_tensor(R.T)
+        fine_pts = (unit.reshape(-1, 3) @ R_t) * MOON_RADIUS_M
+        coarse_pts = None
+        rough_fine = torch.zeros(fine_pts.shape[0], dtype=torch.float32)
+        rough_coarse = torch.zeros(n_coarse_y * n_coarse_x, dtype=torch.float32)
+        for k in range(config.roughness_octaves):
+            wavelength = finest * 2.0 ** k
+            amplitude = 0.5 * config.roughness_slope * wavelength
+            if step > 1 and k > 0:
+                if coarse_pts is None:
+                    coarse_pts = (coarse_unit.reshape(-1, 3) @ R_t) * MOON_RADIUS_M
+                rough_coarse += amplitude * value_noise(coarse_pts, wavelength, config.seed * 131 + k)
+            else:
+                rough_fine += amplitude * value_noise(fine_pts, wavelength, config.seed * 131 + k)
+        rough = rough_fine.reshape(ny, nx)
+        if coarse_pts is not None:
+            rough = rough + F.interpolate(rough_coarse.reshape(1, 1, n_coarse_y, n_coarse_x), size=(ny, nx),
+                                          mode="bilinear", align_corners=True)[0, 0]
+        heights = heights + rough
+    stats["roughness_s"] = time.perf_counter() - t_rough
+
+    # Node positions relative to the camera (float64, then float32: camera-relative values keep
+    # centimetres), normals by central differences.
+    pos = (unit * (MOON_RADIUS_M + heights.to(torch.float64))[..., None] - r_cam_t).to(torch.float32)
+    unit32 = unit.to(torch.float32)
+    du = torch.empty_like(pos)
+    dv = torch.empty_like(pos)
+    du[:, 1:-1] = pos[:, 2:] - pos[:, :-2]
+    du[:, 0], du[:, -1] = pos[:, 1] - pos[:, 0], pos[:, -1] - pos[:, -2]
+    dv[1:-1] = pos[2:] - pos[:-2]
+    dv[0], dv[-1] = pos[1] - pos[0], pos[-1] - pos[-2]
+    normals = torch.linalg.cross(du, dv)
+    normals = normals / torch.clamp(torch.linalg.norm(normals, dim=-1, keepdim=True), min=1e-12)
+    flip = (normals * unit32).sum(-1, keepdim=True) < 0
+    normals = torch.where(flip, -normals, normals)
+    del du, dv, pos
+
+    # Largest slope between neighbouring nodes that see the sphere: the Lipschitz bound of the march.
+    ground = MOON_RADIUS_M * torch.linalg.norm(unit32[:, 1:] - unit32[:, :-1], dim=-1)
+    slope_u = (heights[:, 1:] - heights[:, :-1]).abs() / torch.clamp(ground, min=1e-3)
+    ok_u = hit[:, 1:] & hit[:, :-1]
+    ground_v = MOON_RADIUS_M * torch.linalg.norm(unit32[1:] - unit32[:-1], dim=-1)
+    slope_v = (heights[1:] - heights[:-1]).abs() / torch.clamp(ground_v, min=1e-3)
+    ok_v = hit[1:] & hit[:-1]
+    slopes = torch.cat([slope_u[ok_u], slope_v[ok_v]])
+    lipschitz = float(torch.quantile(slopes[:: max(1, slopes.numel() // 200000)], 0.999)) if slopes.numel() else 1.0
+    lipschitz = min(max(1.15 * lipschitz, 0.05), 4.0)
+    ground_step = float(torch.median(ground[ok_u])) if bool(ok_u.any()) else 100.0
+    grid = _HeightGrid(camera, r_cam, m, heights, normals, lipschitz,
+                       float(heights.min()) - 1.0, float(heights.max()) + 1.0, ground_step)
+    if config.albedo_variation > 0:
+        # Smooth world-fixed albedo variation (wavelength ~64 pixels), on the coarse grid.
+        gsd = float(np.linalg.norm(r) - MOON_RADIUS_M) / camera.fx_px
+        wavelength = 2.0 ** math.ceil(math.log2(max(64.0 * gsd, 1.0)))
+        pts = (coarse_unit.reshape(-1, 3) @ torch.as_tensor(R.T)) * MOON_RADIUS_M
+        albedo = 1.0 + config.albedo_variation * value_noise(pts, wavelength, config.seed * 7 + 99)
+        grid.albedo = albedo.reshape(1, 1, n_coarse_y, n_coarse_x)
+    stats["grid_s"] = time.perf_counter() - t_start
+    stats["lipschitz"] = lipschitz
+    return grid
+
+
+# ----------------------------------------------------------------------------------------------
+# marching
+# ----------------------------------------------------------------------------------------------
+
+def _march(grid: _HeightGrid, origins: torch.Tensor, dirs: torch.Tensor, s_end: torch.Tensor,
+           tolerance: torch.Tensor, config: RenderConfig, stop_outside: bool,
+           below_at_start: list | None = None) -> tuple[torch.Tensor, torch.Tensor, int]:
+    """Sphere-trace rays ``origins + s dirs`` (camera-relative, N) against the terrain.
+
+    Returns (s at the surface, hit bool, iterations); ``below_at_start`` (a list) receives the
+    indices of rays whose origin is already under the surface. A ray stops without a hit when it passes
+    ``s_end``, when it climbs above the highest terrain, or (``stop_outside``) when its footprint
+    leaves the grid. The working set is compacted only when an eighth of it has finished
+    (finished rays are frozen in between), which keeps the gather/scatter overhead low.
+    """
+    n = origins.shape[0]
+    s_out = torch.zeros(n, dtype=torch.float32)
+    hit_out = torch.zeros(n, dtype=torch.bool)
+    over_idx, over_lo, over_hi = [], [], []
+    L = grid.lipschitz
+    relax = config.relaxation
+    climb_limit = grid.h_max - grid.h_min
+    # Compact working set.
+    idx = torch.arange(n)
+    o, d, tol, send = origins, dirs, tolerance, s_end
+    s = torch.zeros(n, dtype=torch.float32)
+    s_prev = torch.zeros(n, dtype=torch.float32)
+    live = torch.ones(n, dtype=torch.bool)
+    n_live = n
+    it = 0
+    while n_live and it < config.max_steps:
+        it += 1
+        w = torch.addcmul(o, s[:, None], d)
+        gap, radial, inside = grid.gap(w)
+        v = (d * radial).sum(dim=1)  # > 0: climbing away from the Moon
+        denom = L * torch.sqrt(torch.clamp(1.0 - v * v, min=0.0)) - v
+        surface = gap < tol
+        under = gap < 0
+        if it == 1 and below_at_start is not None:
+            below_at_start.append(idx[under])
+        escaped = (s > send) | ((v > 0) & ((denom <= 1e-4) | (gap > climb_limit)))
+        if stop_outside:
+            escaped |= ~inside
+        done = live & (surface | escaped)
+        if bool(done.any()):
+            got = done & surface & ~escaped
+            gi = idx[got]
+            s_out[gi] = s[got]
+            hit_out[gi] = True
+            ov = got & under
+            if bool(ov.any()):
+                over_idx.append(idx[ov])
+                over_lo.append(s_prev[ov])
+                over_hi.append(s[ov])
+            live &= ~done
+            n_live = int(live.sum())
+            if n_live and n_live < 0.875 * live.numel():
+                idx, o, d, tol, send = idx[live], o[live], d[live], tol[live], send[live]
+                s, s_prev, gap, denom = s[live], s_prev[live], gap[live], denom[live]
+                live = torch.ones(n_live, dtype=torch.bool)
+        step = relax * gap / torch.clamp(denom, min=1e-4)
+        step = torch.where(live, torch.maximum(step, 0.5 * tol), torch.zeros_like(step))
+        s_prev = s
+        s = s + step
+    if n_live:  # out of steps: accept the last position
+        s_out[idx[live]] = s[live]
+        hit_out[idx[live]] = True
+    # Bisection of overshoots between the last point above and the first point below the surface.
+    if over_idx:
+        oi = torch.cat(over_idx)
+        a, b = torch.cat(over_lo), torch.cat(over_hi)
+        oo, dd = origins[oi], dirs[oi]
+        for _ in range(10):
+            mid = 0.5 * (a + b)
+            gap, _, _ = grid.gap(torch.addcmul(oo, mid[:, None], dd))
+            below = gap < 0
+            b = torch.where(below, mid, b)
+            a = torch.where(below, a, mid)
+        s_out[oi] = 0.5 * (a + b)
+    return s_out, hit_out, it
+
+
+def render_view(terrain: Any, position_moon: np.ndarray, R_moon_from_cam: np.ndarray, sun_moon: np.ndarray,
+                camera: Camera, config: RenderConfig = RenderConfig(), image_seed: int = 0) -> RenderResult:
+    """Render one image (module docstring).
+
+    Parameters
+    ----------
+    terrain : height model (``height_at_unit`` or ``height_m``; e.g. :class:`catalogue_tools.dem.Terrain`).
+    position_moon : (3,) camera centre, m, ``MOON_FIXED``.
+    R_moon_from_cam : (3, 3) attitude.
+    sun_moon : (3,) unit direction to the Sun, ``MOON_FIXED``.
+    camera : intrinsics.
+    config : renderer settings.
+    image_seed : seeds the sensor noise (with ``config.seed``); the terrain does not depend on it.
+    """
+    started = time.perf_counter()
+    stats: dict[str, float] = {}
+    sun = np.asarray(sun_moon, dtype=float).reshape(3)
+    if not np.all(np.isfinite(sun)) or abs(np.linalg.norm(sun) - 1.0) > 1e-3:
+        raise InputError(f"sun direction {sun.tolist()} is not a unit vector (poses need sun_x, sun_y, sun_z)")
+    H, W = camera.height_px, camera.width_px
+    image = np.zeros((H, W), dtype=np.float32)
+    hit_map = np.zeros((H, W), dtype=bool)
+    shadow_map = np.zeros((H, W), dtype=bool)
+    range_map = np.full((H, W), np.inf, dtype=np.float32)
+    grid = _build_grid(terrain, camera, position_moon, R_moon_from_cam, config, stats)
+    if grid is None:
+        stats["total_s"] = time.perf_counter() - started
+        return RenderResult(image, hit_map, shadow_map, range_map, stats)
+
+    R = np.asarray(R_moon_from_cam, dtype=float)
+    r_cam64 = torch.as_tensor(R.T @ np.asarray(position_moon, dtype=float))
+    vv, uu = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
+    rays64 = _pixel_rays(camera, uu, vv).reshape(-1, 3)
+    t_top_near, t_top_far, top_hit = _sphere_roots(r_cam64, rays64, MOON_RADIUS_M + grid.h_max)
+    t_bot_near, _, bot_hit = _sphere_roots(r_cam64, rays64, MOON_RADIUS_M + grid.h_min)
+    valid = top_hit & (t_top_far > 0)
+    t0_all = torch.clamp(t_top_near, min=0.0)
+    t_end_all = torch.where(bot_hit, t_bot_near, t_top_far)
+    t_march = time.perf_counter()
+    t_start_all = t0_all
+    rays_idx = torch.nonzero(valid).flatten()
+    if rays_idx.numel():
+        d = rays64[rays_idx]
+        t0 = t_start_all[rays_idx]
+        t_end = t_end_all[rays_idx] - t0
+        origins = (t0[:, None] * d).to(torch.float32)
+        d32 = d.to(torch.float32)
+        tol = (config.tolerance_px * (t0 + 0.5 * t_end) / camera.fx_px).to(torch.float32)
+        below: list = []
+        s, hit, iters = _march(grid, origins, d32, t_end.to(torch.float32) + tol, tol, config, stop_outside=False,
+                               below_at_start=below)
+        stats["primary_steps"] = iters
+        redo = below[0] if below else torch.zeros(0, dtype=torch.int64)
+        redo = redo[t0[redo] > t0_all[rays_idx[redo]]]
+        if redo.numel():  # started under the surface (the margin was too small): march again from the top
+            t0_redo = t0_all[rays_idx[redo]]
+            shift = (t0[redo] - t0_redo).to(torch.float32)
+            o_redo = (t0_redo[:, None] * d[redo]).to(torch.float32)
+            s_redo, hit_redo, _ = _march(grid, o_redo, d32[redo], t_end[redo].to(torch.float32) + shift + tol[redo],
+                                         tol[redo], config, stop_outside=False)
+            s[redo] = s_redo - shift
+            hit[redo] = hit_redo
+            stats["restarted_rays"] = int(redo.numel())
+        idx = rays_idx[hit]
+        w_hit = origins[hit] + s[hit][:, None] * d32[hit]
+        _, radial, grid_xy, _ = grid.locate(w_hit)
+        normal = grid.sample(grid.normals, grid_xy)
+        normal = normal / torch.clamp(torch.linalg.norm(normal, dim=1, keepdim=True), min=1e-6)
+        sun_cam = torch.as_tensor(R.T @ sun, dtype=torch.float32)
+        view = -d32[hit]
+        mu0 = normal @ sun_cam
+        mu = (normal * view).sum(dim=1)
+        phase = torch.arccos(torch.clamp(view @ sun_cam, -1.0, 1.0))
+        reflect = lunar_lambert(mu0, mu, phase)
+        dist = torch.linalg.norm(w_hit, dim=1)
+        in_shadow = mu0 <= 0
+        if config.shadows:
+            lit_idx = torch.nonzero(~in_shadow).flatten()
+            if lit_idx.numel():
+                gsd = dist[lit_idx] / camera.fx_px
+                offset = 0.5 * gsd
+                start = w_hit[lit_idx] + offset[:, None] * normal[lit_idx]
+                dirs = sun_cam.expand(lit_idx.numel(), 3).contiguous()
+                s_end = torch.full((lit_idx.numel(),), float("inf"))
+                _, blocked, s_iters = _march(grid, start, dirs, s_end, 0.2 * offset, config, stop_outside=True)
+                stats["shadow_steps"] = s_iters
+                in_shadow[lit_idx[blocked]] = True
+        reflect = torch.where(in_shadow, torch.zeros_like(reflect), reflect)
+        if grid.albedo is not None:
+            reflect = reflect * grid.sample(grid.albedo, grid_xy)[:, 0]
+        flat_idx = idx.numpy()
+        image.reshape(-1)[flat_idx] = (config.brightness * reflect).numpy()
+        hit_map.reshape(-1)[flat_idx] = True
+        shadow_map.reshape(-1)[flat_idx] = in_shadow.numpy()
+        range_map.reshape(-1)[flat_idx] = dist.numpy()
+    stats["march_s"] = time.perf_counter() - t_march
+    image = apply_sensor(image, config, image_seed)
+    stats["total_s"] = time.perf_counter() - started
+    return RenderResult(image, hit_map, shadow_map, range_map, stats)
+
+
+def apply_sensor(image: np.ndarray, config: RenderConfig, image_seed: int) -> np.ndarray:
+    """Blur (Gaussian PSF) and noise (read + shot), seeded by ``(config.seed, image_seed)``."""
+    out = image
+    if config.blur_sigma_px > 0:
+        import cv2
+
+        out = cv2.GaussianBlur(out, (0, 0), sigmaX=config.blur_sigma_px, borderType=cv2.BORDER_REFLECT)
+    if config.read_noise > 0 or config.shot_noise > 0:
+        rng = np.random.default_rng([int(config.seed), int(image_seed)])
+        sigma = np.sqrt(config.read_noise ** 2 + config.shot_noise ** 2 * np.clip(out, 0.0, None))
+        out = out + sigma.astype(np.float32) * rng.standard_normal(out.shape, dtype=np.float32)
+    return np.clip(out, 0.0, 1.0).astype(np.float32)
+
+
+def quantize(image: np.ndarray, bit_depth: int) -> np.ndarray:
+    """[0, 1] float image -> uint8 or uint16."""
+    top = 255 if bit_depth == 8 else 65535
+    dtype = np.uint8 if bit_depth == 8 else np.uint16
+    return np.round(np.clip(image, 0.0, 1.0) * top).astype(dtype)
+
+
+def encode_png(image: np.ndarray, bit_depth: int) -> bytes:
+    """PNG bytes of a [0, 1] float image at 8 or 16 bits."""
+    import cv2
+
+    ok, buffer = cv2.imencode(".png", quantize(image, bit_depth), [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    if not ok:
+        raise RuntimeError("PNG encoding failed")
+    return buffer.tobytes()
+
+
+# ----------------------------------------------------------------------------------------------
+# many poses: resumable, with worker processes (or Ray)
+# ----------------------------------------------------------------------------------------------
+
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(catalogue_path: str | None, dem: str | None, config: RenderConfig, camera: dict, threads: int) -> None:
+    """Process initialiser: one terrain per process (its k-d trees are built once)."""
+    from datagen.terrain_sampling import FlatSphere, load_terrain
+
+    torch.set_num_threads(max(1, int(threads)))
+    _WORKER["terrain"] = load_terrain(catalogue_path, dem=dem) if catalogue_path else FlatSphere()
+    _WORKER["config"] = config
+    _WORKER["camera"] = Camera.from_dict(camera)
+
+
+def _render_task(task: tuple[int, list, list, list, str]) -> tuple[int, float, str | None]:
+    """Render one pose and write its PNG atomically; returns (image_id, seconds, error or None)."""
+    from stella.io import atomic_write_bytes
+
+    image_id, position, R, sun, path = task
+    try:
+        result = render_view(_WORKER["terrain"], np.asarray(position), np.asarray(R), np.asarray(sun),
+                             _WORKER["camera"], _WORKER["config"], image_seed=image_id)
+        atomic_write_bytes(path, encode_png(result.image, _WORKER["config"].bit_depth))
+        return image_id, float(result.stats["total_s"]), None
+    except InputError as exc:
+        return image_id, 0.0, str(exc)
+
+
+@dataclass(frozen=True)
+class RenderRunResult:
+    """What :func:`render_poses` did."""
+
+    rendered: int
+    skipped_existing: int
+    failed: dict[int, str]
+    seconds_per_image: float
+    wall_s: float
+
+
+def render_poses(poses: Any, camera: Camera, catalogue_path: str | None, out_dir: str, config: RenderConfig,
+                 force: bool = False, workers: int = 1, use_ray: bool = False, threads: int | None = None,
+                 dem: str | None = None, progress: bool = True, terrain: Any = None) -> RenderRunResult:
+    """Render every pose of a :class:`datagen.random_poses.PoseSet` to ``out_dir/images/{image_id:06d}.png``.
+
+    Resumable: an existing image is kept unless ``force``. ``workers`` processes on this machine
+    (each with ``threads`` torch threads; default: the cores shared out), or a Ray cluster with
+    ``use_ray`` (``pip install .[cluster]``; Ray's ``multiprocessing.Pool`` over the cluster).
+    ``threads`` torch threads per process (default 1).
+    ``catalogue_path`` None renders the bare sphere; ``terrain`` (a height model already in
+    memory) replaces the catalogue's terrain when rendering in this process (``workers=1``).
+    """
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    started = time.perf_counter()
+    images = Path(out_dir) / "images"
+    images.mkdir(parents=True, exist_ok=True)
+    tasks = []
+    skipped = 0
+    for row in range(len(poses)):
+        image_id = int(poses.image_id[row])
+        path = images / f"{image_id:06d}.png"
+        if path.is_file() and not force:
+            skipped += 1
+            continue
+        sun = poses.sun_moon[row]
+        if not np.all(np.isfinite(sun)):
+            raise InputError(f"poses: image_id {image_id}: no Sun direction (columns sun_x, sun_y, sun_z)")
+        tasks.append((image_id, poses.position_moon[row].tolist(), poses.R_moon_from_cam[row].tolist(),
+                      sun.tolist(), str(path)))
+    workers = max(1, int(workers))
+    if threads is None:
+        # One torch thread per process: intra-op threads spin badly on a shared or busy machine;
+        # use --workers for parallelism.
+        threads = 1
+    init_args = (catalogue_path, dem, config, camera.to_dict(), threads)
+    failed: dict[int, str] = {}
+    seconds: list[float] = []
+    bar = tqdm(total=len(tasks), desc="render", unit="image", disable=not progress)
+
+    def collect(item: tuple[int, float, str | None]) -> None:
+        image_id, dt, error = item
+        if error is None:
+            seconds.append(dt)
+        else:
+            failed[image_id] = error
+            tqdm.write(f"warning: image {image_id:06d}: {error}; not rendered")
+        bar.update(1)
+
+    if tasks and use_ray:
+        try:
+            from ray.util.multiprocessing import Pool as RayPool
+        except ImportError:
+            raise InputError("--ray needs Ray: pip install 'stella-cbn[cluster]'") from None
+        with RayPool(processes=workers if workers > 1 else None, initializer=_init_worker, initargs=init_args) as pool:
+            for item in pool.imap_unordered(_render_task, tasks):
+                collect(item)
+    elif tasks and workers > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        context = mp.get_context("spawn")  # torch and fork do not mix
+        with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_init_worker,
+                                 initargs=init_args) as pool:
+            for item in pool.map(_render_task, tasks, chunksize=1):
+                collect(item)
+    elif tasks:
+        previous = torch.get_num_threads()
+        if terrain is not None:
+            _init_worker(None, None, config, camera.to_dict(), threads)
+            _WORKER["terrain"] = terrain
+        else:
+            _init_worker(*init_args)
+        try:
+            for task in tasks:
+                collect(_render_task(task))
+        finally:
+            torch.set_num_threads(previous)
+    bar.close()
+    return RenderRunResult(rendered=len(seconds), skipped_existing=skipped, failed=failed,
+                           seconds_per_image=float(np.mean(seconds)) if seconds else float("nan"),
+                           wall_s=time.perf_counter() - started)

@@ -1,0 +1,160 @@
+"""``datagen dataset`` / ``render`` / ``masks`` / ``preview`` end to end on a tiny config, and the pose sampler."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import typer
+from typer.testing import CliRunner
+
+from datagen import cli_images
+from datagen.dataset import SplitConfig, load_dataset_config, make_split
+from datagen.random_poses import RandomPoseConfig, poses_from_table, sample_random_poses
+from stella.errors import InputError
+from stella.geometry import MOON_RADIUS_M, boresight_sphere_intersection, off_nadir_angle
+from stella.io import read_table
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+
+def make_app() -> typer.Typer:
+    app = typer.Typer(add_completion=False)
+
+    @app.callback()
+    def _group() -> None:
+        """datagen (test app; the real one registers the same commands)."""
+
+    cli_images.register(app)
+    return app
+
+
+TINY = ["--set", "camera.width_px=64", "--set", "camera.height_px=64", "--set", "poses.count=4",
+        "--set", "catalogue.synthetic.region_deg=[-5,5,-5,5]", "--set", "catalogue.synthetic.min_diameter_km=4.0",
+        "--set", "masks.min_b_px=1.0"]
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    root = tmp_path_factory.mktemp("smoke")
+    runner = CliRunner()
+    env = {"STELLA_CACHE_DIR": str(root / "cache")}
+    out = root / "data"
+    result = runner.invoke(make_app(), ["dataset", "--config", str(CONFIGS / "smoke.yaml"), "--out", str(out), *TINY],
+                           env=env)
+    assert result.exit_code == 0, result.output
+    return runner, env, out, result.output
+
+
+def test_smoke_dataset_folder_is_complete(smoke):
+    _, _, out, output = smoke
+    for name in ("camera.json", "poses.parquet", "gt_ellipses.parquet", "annotations.json", "split.json",
+                 "manifest.json", "catalogue.parquet"):
+        assert (out / name).is_file(), name
+    ids = read_table(out / "poses.parquet")["image_id"].to_pylist()
+    assert ids == [0, 1, 2, 3]
+    for image_id in ids:
+        image = cv2.imread(str(out / "images" / f"{image_id:06d}.png"), cv2.IMREAD_UNCHANGED)
+        assert image.shape == (64, 64) and image.dtype == np.uint8 and image.mean() > 20
+    split = json.loads((out / "split.json").read_text())
+    assert sorted(split["train"] + split["val"] + split["test"]) == ids
+    assert len(split["train"]) == 2  # round(0.6 * 4)
+    coco = json.loads((out / "annotations.json").read_text())
+    gt = read_table(out / "gt_ellipses.parquet")
+    assert len(coco["annotations"]) == gt.num_rows > 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["counts"]["rendered"] == 4 and manifest["config"]["camera"]["width_px"] == 64
+    assert "4 images (4 rendered" in output
+
+
+def test_rerun_keeps_existing_images(smoke):
+    runner, env, out, _ = smoke
+    before = (out / "images" / "000002.png").read_bytes()
+    result = runner.invoke(make_app(), ["dataset", "--config", str(CONFIGS / "smoke.yaml"), "--out", str(out), *TINY],
+                           env=env)
+    assert result.exit_code == 0, result.output
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["counts"]["rendered"] == 0 and manifest["counts"]["kept_existing_images"] == 4
+    assert (out / "images" / "000002.png").read_bytes() == before
+
+
+def test_masks_command_names_a_corrupt_image_and_preview_draws(smoke, tmp_path):
+    runner, env, out, _ = smoke
+    # A copy of the dataset whose image 1 was replaced by an external renderer's broken file.
+    copy = tmp_path / "external"
+    (copy / "images").mkdir(parents=True)
+    for name in ("poses.parquet", "camera.json"):
+        (copy / name).write_bytes((out / name).read_bytes())
+    for image_id in (0, 2, 3):
+        name = f"{image_id:06d}.png"
+        (copy / "images" / name).write_bytes((out / "images" / name).read_bytes())
+    (copy / "images" / "000001.png").write_bytes(b"garbage")
+    result = runner.invoke(make_app(), ["masks", "--dataset", str(copy), "--catalogue", str(out / "catalogue.parquet"),
+                                        "--set", "min_b_px=1.0"], env=env)
+    assert result.exit_code == 0, result.output
+    assert "000001.png: not a readable image; image skipped" in result.output
+    coco = json.loads((copy / "annotations.json").read_text())
+    assert [im["id"] for im in coco["images"]] == [0, 2, 3]
+    # The same ground truth as the dataset's own for the images in both.
+    ours = read_table(out / "gt_ellipses.parquet").to_pydict()
+    theirs = read_table(copy / "gt_ellipses.parquet").to_pydict()
+    keep = [i for i, image_id in enumerate(ours["image_id"]) if image_id != 1]
+    assert theirs["crater_id"] == [ours["crater_id"][i] for i in keep]
+
+    preview = tmp_path / "preview.png"
+    result = runner.invoke(make_app(), ["preview", str(out), "--image-id", "0", "--out", str(preview)])
+    assert result.exit_code == 0, result.output
+    drawn = cv2.imread(str(preview), cv2.IMREAD_COLOR)
+    assert drawn.shape == (64, 64, 3)
+    n_craters = ours["image_id"].count(0)
+    coloured = np.abs(drawn[..., 2].astype(int) - drawn[..., 0].astype(int)) > 60
+    assert (coloured.sum() > 0) == (n_craters > 0)
+
+
+def test_bad_config_value_is_one_line_naming_the_field(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("poses:\n  random:\n    off_nadir_deg: [95]\n")
+    with pytest.raises(InputError, match=r"bad.yaml: field 'poses.random.off_nadir_deg' value \[95.0\]"):
+        load_dataset_config(bad)
+    unknown = tmp_path / "unknown.yaml"
+    unknown.write_text("render:\n  colour: red\n")
+    with pytest.raises(InputError, match="unknown key 'render.colour'"):
+        load_dataset_config(unknown)
+
+
+def test_shipped_configs_load():
+    plus = load_dataset_config(CONFIGS / "cresent_plus.yaml")
+    assert plus.poses.count == 9595 and plus.poses.random.off_nadir_deg == tuple(float(a) for a in range(20, 70, 5))
+    assert (plus.split.train, plus.split.val, plus.split.test) == (0.6, 0.2, 0.2)
+    for name in ("cresent365_dataset.yaml", "cresent365.yaml"):
+        c365 = load_dataset_config(CONFIGS / name)
+        assert c365.poses.source == "orbit" and c365.poses.orbit_config.endswith("cresent365.yaml")
+        assert c365.split.test == 1.0
+
+
+def test_random_poses_follow_the_cresent_plus_recipe():
+    config = RandomPoseConfig()
+    table = sample_random_poses(config, 40, np.random.default_rng(1))
+    poses = poses_from_table(table)
+    altitude = np.linalg.norm(poses.position_moon, axis=1) - MOON_RADIUS_M
+    np.testing.assert_allclose(altitude, 100e3, atol=1e-6)
+    off = np.degrees(off_nadir_angle(poses.position_moon, poses.R_moon_from_cam))
+    np.testing.assert_allclose(off, np.resize(np.arange(20.0, 70.0, 5.0), 40), atol=1e-9)
+    ground, hit = boresight_sphere_intersection(poses.position_moon, poses.R_moon_from_cam)
+    assert hit.all()
+    phi = np.degrees(np.arccos(np.sum(ground / MOON_RADIUS_M * poses.sun_moon, axis=1)))
+    np.testing.assert_allclose(phi, table["solar_angle_deg"].to_numpy(), atol=1e-9)
+    assert (phi >= 20.0).all() and (phi <= 60.0).all()
+    again = sample_random_poses(config, 40, np.random.default_rng(1))
+    assert again.equals(table)
+
+
+def test_split_is_seeded_and_complete():
+    ids = np.arange(100, 200)
+    a = make_split(ids, SplitConfig(), seed=3)
+    assert [len(a[k]) for k in ("train", "val", "test")] == [60, 20, 20]
+    assert sorted(a["train"] + a["val"] + a["test"]) == ids.tolist()
+    assert make_split(ids, SplitConfig(), seed=3) == a != make_split(ids, SplitConfig(), seed=4)
