@@ -37,6 +37,7 @@ from stella.geometry import (
     project_craters,
     surface_error_m,
 )
+from stella.config import load_config
 from stella.locate import LocateConfig, locate_image
 from stella.pose import PoseConfig, estimate_pose
 from stella.simulate import DetectionNoise, draw_prior, simulate_detections
@@ -124,6 +125,8 @@ def main() -> None:
     parser.add_argument("--misses", type=float, default=0.2)
     parser.add_argument("--min-gt-axis-px", type=float, default=4.0)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--set", dest="overrides", action="append", default=[],
+                        help="override a LocateConfig value, e.g. --set rematch_iterations=0")
     parser.add_argument("--hold-attitude", action="store_true", help="also run with the attitude held at the prior")
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "locate.json")
     args = parser.parse_args()
@@ -135,7 +138,7 @@ def main() -> None:
     print(f"catalogue {catalogue}: {len(index)} craters, index built in {time.perf_counter() - t0:.1f} s")
     camera = Camera.from_fov(1024, 1024, 60.0)
     variants = [""] + ([" (attitude held)"] if args.hold_attitude else [])
-    config = LocateConfig()
+    config = load_config(LocateConfig, None, args.overrides)
     results = {"config": {k: v for k, v in vars(args).items() if k != "out"}, "levels": {}}
     results["config"]["catalogue"] = str(catalogue)
     for noise in args.noise:

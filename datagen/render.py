@@ -68,8 +68,6 @@ class RenderConfig:
     #: Albedo variation: amplitude of a smooth world-fixed noise (fraction of the albedo).
     albedo_variation: float = 0.08
     shadows: bool = True
-    #: Interpolate a global base DEM bicubically (no bilinear checkerboard in the shading).
-    smooth_dem: bool = True
     #: Sphere-tracing step relaxation (1 = strictly safe; overshoots are bisected back).
     relaxation: float = 1.6
     max_steps: int = 160
@@ -288,7 +286,7 @@ def _build_grid(terrain: Any, camera: Camera, position_moon: np.ndarray, R_moon_
     coarse_unit, _ = footprints(cuu, cvv)
     coarse_moon = coarse_unit.reshape(-1, 3).numpy() @ R.T
     t_terrain = time.perf_counter()
-    h = heights_at_unit(terrain, coarse_moon, smooth_dem=config.smooth_dem)
+    h = heights_at_unit(terrain, coarse_moon)
     stats["terrain_s"] = time.perf_counter() - t_terrain
     h = np.where(np.isfinite(h), h, 0.0).reshape(n_coarse_y, n_coarse_x)
     heights = torch.as_tensor(h, dtype=torch.float32)

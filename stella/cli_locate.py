@@ -1,4 +1,4 @@
-"""``stella locate``, ``stella simulate-detections``, ``stella make-priors``."""
+"""``stella locate``, ``stella simulate-detections``, ``stella make-priors``, ``stella metrics``."""
 
 from __future__ import annotations
 
@@ -48,6 +48,19 @@ def register(app: typer.Typer) -> None:
 
         n = simulate_dataset_detections(dataset, out, DetectionNoise(noise_px, outlier_fraction, miss_fraction), seed)
         typer.echo(f"{n} detections -> {out}")
+
+    @app.command("metrics")
+    def metrics_command(
+        estimates: List[Path] = typer.Option(..., "--estimates", help="estimates.parquet and/or od.parquet (repeatable)"),
+        poses: Path = typer.Option(..., help="poses.parquet (or the dataset folder) with the true poses"),
+        out: Path = typer.Option(Path("metrics.json"), help="metrics.json to write"),
+    ) -> None:
+        """Position, angular and observed-surface errors per method against the true poses."""
+        from stella.scoring import format_metrics, write_metrics
+
+        metrics = write_metrics(list(estimates), poses, out)
+        typer.echo(format_metrics(metrics))
+        typer.echo(f"-> {out}")
 
     @app.command("make-priors")
     def priors_command(

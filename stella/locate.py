@@ -26,7 +26,7 @@ from tqdm import tqdm
 
 from stella.errors import InputError
 from stella.geometry import Camera, matrix_to_quaternion, quaternion_to_matrix
-from stella.identify import IdentifyConfig, identify_craters
+from stella.identify import IdentifyConfig, effective_epsilon, identify_craters, match_at_position
 from stella.io import atomic_write_json, atomic_write_table, build_manifest, read_json, read_table
 from stella.pose import PoseConfig, estimate_pose
 from stella.types import CraterSet, PoseEstimate, PosePrior, failed_estimate
@@ -43,6 +43,8 @@ class LocateConfig:
     identify: IdentifyConfig = IdentifyConfig()
     pose: PoseConfig = PoseConfig()
     min_axis_px: float = 3.0   # visibility sub-catalogue: drop craters smaller than this from every pose
+    rematch_iterations: int = 1  # re-identify at the PnC pose and solve again (0: the paper's single pass)
+    rematch_scale: float = 2.5   # re-match within min(epsilon, rematch_scale * median residual)
 
 
 def _sub_catalogue(index, prior: PosePrior, camera: Camera, config: LocateConfig) -> CraterSet:
@@ -84,6 +86,24 @@ def locate_image(detections: np.ndarray, prior: PosePrior, index, camera: Camera
     matches = identification.matches
     estimate = estimate_pose(detections[matches[:, 0]], craters.subset(matches[:, 1]), prior, camera,
                              initial_position_moon=identification.position_moon, config=config.pose)
+    epsilon = effective_epsilon(config.identify, camera)
+    for _ in range(config.rematch_iterations):
+        # The PnC pose is far better than the CID hypothesis, so correspondences can be taken
+        # again from it, within a threshold set by the residual scale rather than epsilon.
+        if not estimate.ok:
+            break
+        tolerance = epsilon
+        if config.rematch_scale > 0 and estimate.residuals.size:
+            tolerance = min(epsilon, config.rematch_scale * float(np.median(estimate.residuals)))
+        new_matches, _ = match_at_position(detections, craters, estimate.position_moon, estimate.R_moon_from_cam,
+                                           camera, max(tolerance, config.pose.min_c))
+        if new_matches.shape[0] < config.pose.min_matches:
+            break
+        refined = estimate_pose(detections[new_matches[:, 0]], craters.subset(new_matches[:, 1]), prior, camera,
+                                initial_position_moon=estimate.position_moon, config=config.pose)
+        if not refined.ok:
+            break
+        matches, estimate = new_matches, refined
     return dataclasses.replace(estimate, matches=matches, matched_crater_id=craters.crater_id[matches[:, 1]],
                                runtime_s=time.perf_counter() - start)
 

@@ -235,8 +235,12 @@ def test_embedded_dem_values_and_wrap():
     assert dem.height_m(lat, lon) == pytest.approx(0.5 * float(dem.data[100, 300]))
     # Longitude wrap: +180.1 and -179.9 are the same place; the seam is interpolated, not clamped.
     assert dem.height_m(10.0, 180.1) == pytest.approx(dem.height_m(10.0, -179.9))
+    # The embedded DEM is bicubic (Keys, a = -0.5): halfway between two samples the weights are
+    # (-1, 9, 9, -1) / 16, and at the seam they reach across it to columns 1022, 1023, 0 and 1.
+    assert dem.interpolation == "bicubic"
     seam = dem.height_m(lat, 180.0)
-    assert seam == pytest.approx(0.5 * 0.5 * (float(dem.data[100, 0]) + float(dem.data[100, 1023])))
+    row = dem.data[100].astype(float)
+    assert seam == pytest.approx(0.5 * (-row[1022] + 9 * row[1023] + 9 * row[0] - row[1]) / 16)
     # Mare Imbrium is low (DOMAIN.md: about -2388 m), the farside highlands high.
     assert dem.height_m(33.0, -16.0) < -2000.0
 

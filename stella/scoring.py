@@ -1,0 +1,100 @@
+"""Pose metrics of estimates against the true poses: ``metrics.json`` (CONVENTIONS.md).
+
+Per method: image counts by status, and mean / median / std / RMS / p95 of the paper's three
+metrics (section 5.2) -- position error, angular error, observed surface error -- and of the
+runtime. Rows without an attitude (``od`` rows where the core had none) count for the position
+error only.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from stella.datasets import read_poses
+from stella.errors import InputError
+from stella.geometry import angular_error_rad, position_error_m, quaternion_to_matrix, surface_error_m
+from stella.io import atomic_write_json, build_manifest, read_table
+
+ESTIMATE_COLUMNS = ("image_id", "method", "status", "x_m", "y_m", "z_m", "qw", "qx", "qy", "qz")
+
+
+def _stats(values: np.ndarray) -> dict:
+    values = values[np.isfinite(values)]
+    if values.size == 0:
+        return {"count": 0, "mean": None, "median": None, "std": None, "rms": None, "p95": None, "max": None}
+    return {"count": int(values.size), "mean": float(values.mean()), "median": float(np.median(values)),
+            "std": float(values.std()), "rms": float(np.sqrt(np.mean(values ** 2))),
+            "p95": float(np.percentile(values, 95)), "max": float(values.max())}
+
+
+def score_estimates(estimates_path: str | Path, poses_path: str | Path) -> dict:
+    """Metrics per method of an estimates table against the true poses of a dataset."""
+    table = read_table(estimates_path, ESTIMATE_COLUMNS)
+    data = table.to_pydict()
+    true_ids, true_pos, true_R = read_poses(poses_path)
+    lookup = {int(i): k for k, i in enumerate(true_ids)}
+    out: dict = {}
+    methods = sorted(set(data["method"]))
+    image_id = np.asarray(data["image_id"], dtype=np.int64)
+    missing = [i for i in np.unique(image_id) if int(i) not in lookup]
+    if missing:
+        raise InputError(f"{estimates_path}: column 'image_id' value {int(missing[0])} has no true pose in {poses_path}")
+    method = np.asarray(data["method"])
+    status = np.asarray(data["status"])
+    position = np.column_stack([np.asarray(data[k], dtype=float) for k in ("x_m", "y_m", "z_m")])
+    quat = np.column_stack([np.asarray(data[k], dtype=float) for k in ("qw", "qx", "qy", "qz")])
+    runtime = np.asarray(data["runtime_s"], dtype=float) if "runtime_s" in data else np.full(len(method), np.nan)
+    for name in methods:
+        sel = np.flatnonzero(method == name)
+        ok = sel[(status[sel] == "ok") & np.all(np.isfinite(position[sel]), axis=1)]
+        rows = np.array([lookup[int(i)] for i in image_id[ok]], dtype=np.int64)
+        pos_err = position_error_m(position[ok], true_pos[rows]) if ok.size else np.zeros(0)
+        has_att = np.all(np.isfinite(quat[ok]), axis=1) if ok.size else np.zeros(0, dtype=bool)
+        ang = np.full(ok.size, np.nan)
+        surf = np.full(ok.size, np.nan)
+        if has_att.any():
+            R_est = quaternion_to_matrix(quat[ok][has_att])
+            ang[has_att] = np.degrees(angular_error_rad(R_est, true_R[rows[has_att]]))
+            surf[has_att] = surface_error_m(position[ok][has_att], R_est, true_pos[rows[has_att]], true_R[rows[has_att]])
+        statuses, counts = np.unique(status[sel], return_counts=True)
+        out[name] = {
+            "images": int(sel.size), "with_pose": int(ok.size),
+            "fraction_with_pose": float(ok.size / sel.size) if sel.size else 0.0,
+            "statuses": {str(s): int(c) for s, c in zip(statuses, counts)},
+            "position_error_m": _stats(pos_err), "angular_error_deg": _stats(ang),
+            "surface_error_m": _stats(surf), "runtime_s": _stats(runtime[sel]),
+        }
+    return out
+
+
+def format_metrics(metrics: dict) -> str:
+    """A text table of :func:`score_estimates`' result."""
+    lines = [f"{'method':<16} {'images':>7} {'pose %':>7} {'pos mean m':>11} {'pos med m':>10} {'pos rms m':>10} "
+             f"{'ang med deg':>12} {'surf med m':>11} {'rt med s':>9}"]
+
+    def fmt(v, spec):
+        return format(v, spec) if v is not None else "-"
+
+    for name, m in metrics.items():
+        p, a, s, r = m["position_error_m"], m["angular_error_deg"], m["surface_error_m"], m["runtime_s"]
+        lines.append(f"{name:<16} {m['images']:>7d} {100 * m['fraction_with_pose']:>7.1f} {fmt(p['mean'], '11.1f')} "
+                     f"{fmt(p['median'], '10.1f')} {fmt(p['rms'], '10.1f')} {fmt(a['median'], '12.5f')} "
+                     f"{fmt(s['median'], '11.1f')} {fmt(r['median'], '9.3f')}")
+    return "\n".join(lines)
+
+
+def write_metrics(estimates_paths: list[str | Path], poses_path: str | Path, out_path: str | Path) -> dict:
+    """Score one or more estimates files (e.g. ``estimates.parquet`` and ``od.parquet``); write ``metrics.json``."""
+    metrics: dict = {}
+    for path in estimates_paths:
+        for name, m in score_estimates(path, poses_path).items():
+            metrics[name] = m
+    manifest = build_manifest("stella metrics", inputs={"poses": poses_path,
+                                                        **{f"estimates_{k}": p for k, p in enumerate(estimates_paths)}})
+    atomic_write_json(out_path, {"methods": metrics, "manifest": manifest})
+    return metrics
+
+
+__all__ = ["score_estimates", "format_metrics", "write_metrics"]
