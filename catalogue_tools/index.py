@@ -198,7 +198,7 @@ class CatalogueIndex:
         sin_margin = np.where(margin >= np.pi / 2, np.inf, np.sin(np.minimum(margin, np.pi / 2)))
         signed = line @ (R0 @ normals.T)  # (C - r0) . (R0 n) = (R0^T (C - r0)) . n
         in_view = np.all(signed >= -(sin_margin * dist + 1e-9)[:, None], axis=1) | (ratio >= 1.0)
-        position, centres, a, in_view_dist = position[in_view], centres[in_view], a[in_view], dist[in_view]
+        position, centres, a = position[in_view], centres[in_view], a[in_view]
 
         # 3. Size: an upper bound of the image semi-major axis over every pose.
         nearest = np.clip(centres, r0 - sigma_pos_m, r0 + sigma_pos_m)

@@ -372,12 +372,10 @@ def _build_grid(terrain: Any, camera: Camera, position_moon: np.ndarray, R_moon_
 # ----------------------------------------------------------------------------------------------
 
 def _march(grid: _HeightGrid, origins: torch.Tensor, dirs: torch.Tensor, s_end: torch.Tensor,
-           tolerance: torch.Tensor, config: RenderConfig, stop_outside: bool,
-           below_at_start: list | None = None) -> tuple[torch.Tensor, torch.Tensor, int]:
+           tolerance: torch.Tensor, config: RenderConfig, stop_outside: bool) -> tuple[torch.Tensor, torch.Tensor, int]:
     """Sphere-trace rays ``origins + s dirs`` (camera-relative, N) against the terrain.
 
-    Returns (s at the surface, hit bool, iterations); ``below_at_start`` (a list) receives the
-    indices of rays whose origin is already under the surface. A ray stops without a hit when it passes
+    Returns (s at the surface, hit bool, iterations). A ray stops without a hit when it passes
     ``s_end``, when it climbs above the highest terrain, or (``stop_outside``) when its footprint
     leaves the grid. The working set is compacted only when an eighth of it has finished
     (finished rays are frozen in between), which keeps the gather/scatter overhead low.
@@ -405,8 +403,6 @@ def _march(grid: _HeightGrid, origins: torch.Tensor, dirs: torch.Tensor, s_end: 
         denom = L * torch.sqrt(torch.clamp(1.0 - v * v, min=0.0)) - v
         surface = gap < tol
         under = gap < 0
-        if it == 1 and below_at_start is not None:
-            below_at_start.append(idx[under])
         escaped = (s > send) | ((v > 0) & ((denom <= 1e-4) | (gap > climb_limit)))
         if stop_outside:
             escaped |= ~inside
@@ -488,30 +484,16 @@ def render_view(terrain: Any, position_moon: np.ndarray, R_moon_from_cam: np.nda
     t0_all = torch.clamp(t_top_near, min=0.0)
     t_end_all = torch.where(bot_hit, t_bot_near, t_top_far)
     t_march = time.perf_counter()
-    t_start_all = t0_all
     rays_idx = torch.nonzero(valid).flatten()
     if rays_idx.numel():
         d = rays64[rays_idx]
-        t0 = t_start_all[rays_idx]
+        t0 = t0_all[rays_idx]
         t_end = t_end_all[rays_idx] - t0
         origins = (t0[:, None] * d).to(torch.float32)
         d32 = d.to(torch.float32)
         tol = (config.tolerance_px * (t0 + 0.5 * t_end) / camera.fx_px).to(torch.float32)
-        below: list = []
-        s, hit, iters = _march(grid, origins, d32, t_end.to(torch.float32) + tol, tol, config, stop_outside=False,
-                               below_at_start=below)
+        s, hit, iters = _march(grid, origins, d32, t_end.to(torch.float32) + tol, tol, config, stop_outside=False)
         stats["primary_steps"] = iters
-        redo = below[0] if below else torch.zeros(0, dtype=torch.int64)
-        redo = redo[t0[redo] > t0_all[rays_idx[redo]]]
-        if redo.numel():  # started under the surface (the margin was too small): march again from the top
-            t0_redo = t0_all[rays_idx[redo]]
-            shift = (t0[redo] - t0_redo).to(torch.float32)
-            o_redo = (t0_redo[:, None] * d[redo]).to(torch.float32)
-            s_redo, hit_redo, _ = _march(grid, o_redo, d32[redo], t_end[redo].to(torch.float32) + shift + tol[redo],
-                                         tol[redo], config, stop_outside=False)
-            s[redo] = s_redo - shift
-            hit[redo] = hit_redo
-            stats["restarted_rays"] = int(redo.numel())
         idx = rays_idx[hit]
         w_hit = origins[hit] + s[hit][:, None] * d32[hit]
         _, radial, grid_xy, _ = grid.locate(w_hit)

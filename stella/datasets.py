@@ -8,11 +8,10 @@ from pathlib import Path
 import numpy as np
 
 from stella.errors import InputError
-from stella.geometry import Camera, matrix_to_quaternion, quaternion_to_matrix
-from stella.io import atomic_write_json, atomic_write_table, build_manifest, read_json, read_table
+from stella.geometry import Camera, matrix_to_quaternion
+from stella.io import atomic_write_json, atomic_write_table, build_manifest, read_table
 from stella.simulate import DetectionNoise, draw_prior, simulate_detections
 
-POSE_COLUMNS = ("image_id", "x_m", "y_m", "z_m", "qw", "qx", "qy", "qz")
 GT_COLUMNS = ("image_id", "crater_id", "x_px", "y_px", "a_px", "b_px", "theta_rad")
 
 
@@ -28,25 +27,21 @@ def _dataset_file(dataset: str | Path, name: str) -> Path:
 
 
 def read_poses(dataset: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """True poses of a dataset -> (image_id (N,), positions (N, 3), R_moon_from_cam (N, 3, 3))."""
-    path = _dataset_file(dataset, "poses.parquet")
-    table = read_table(path, POSE_COLUMNS)
-    cols = {}
-    for name in POSE_COLUMNS:
-        values = np.asarray(table.column(name).to_numpy(zero_copy_only=False), dtype=float)
-        bad = ~np.isfinite(values)
-        if bad.any():
-            row = int(np.flatnonzero(bad)[0])
-            raise InputError(f"{path}: column '{name}', row {row}: value {float(values[row])!r} is not finite")
-        cols[name] = values
-    q = np.column_stack([cols[k] for k in ("qw", "qx", "qy", "qz")])
-    return (cols["image_id"].astype(np.int64), np.column_stack([cols["x_m"], cols["y_m"], cols["z_m"]]),
-            quaternion_to_matrix(q))
+    """True poses of a dataset -> (image_id (N,), positions (N, 3), R_moon_from_cam (N, 3, 3)).
+
+    Validation is ``datagen``'s pose reader (the writer's own check of the file).
+    """
+    from datagen.random_poses import read_poses as read_pose_set
+
+    poses = read_pose_set(_dataset_file(dataset, "poses.parquet"))
+    return poses.image_id, poses.position_moon, poses.R_moon_from_cam
 
 
 def read_dataset_camera(dataset: str | Path) -> Camera:
-    path = _dataset_file(dataset, "camera.json")
-    return Camera.from_dict(read_json(path), source=str(path))
+    """``camera.json`` of a dataset folder."""
+    from datagen.random_poses import read_camera
+
+    return read_camera(_dataset_file(dataset, "camera.json"))
 
 
 def read_gt_ellipses(dataset: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

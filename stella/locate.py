@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -27,7 +26,7 @@ from tqdm import tqdm
 from stella.errors import InputError
 from stella.geometry import Camera, matrix_to_quaternion, quaternion_to_matrix
 from stella.identify import IdentifyConfig, effective_epsilon, identify_craters, match_at_position
-from stella.io import atomic_write_json, atomic_write_table, build_manifest, read_json, read_table
+from stella.io import atomic_write_json, atomic_write_table, build_manifest, read_table
 from stella.pose import PoseConfig, estimate_pose
 from stella.types import CraterSet, PoseEstimate, PosePrior, failed_estimate
 
@@ -169,7 +168,9 @@ def read_priors(path: str | Path) -> dict[int, PosePrior]:
 
 def read_camera(path: str | Path) -> Camera:
     """Read ``camera.json``."""
-    return Camera.from_dict(read_json(path), source=str(path))
+    from datagen.random_poses import read_camera as read_camera_json
+
+    return read_camera_json(path)
 
 
 def estimates_table(image_ids: Sequence[int], estimates: Sequence[PoseEstimate],

@@ -10,7 +10,6 @@ import sys
 import numpy as np
 import pytest
 import typer
-from typer.testing import CliRunner
 
 from stella.cli_support import run_app
 from stella.config import load_config, parse_overrides, to_mapping

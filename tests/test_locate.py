@@ -241,3 +241,31 @@ def test_chance_matches_do_not_pass_as_an_identification():
     genuine = identify_craters(scene.ellipses, craters, prior, camera, unscaled)
     assert genuine.status == "ok"
     assert np.linalg.norm(genuine.position_moon - scene.position_moon) < 2_000.0
+
+
+def test_metrics_against_hand_computed_errors(tmp_path):
+    from stella.geometry import rotation_matrix_z
+    from stella.scoring import score_estimates
+
+    scenes, _ = make_mini_dataset(tmp_path, n_images=2)
+    R0 = scenes[0].R_moon_from_cam @ rotation_matrix_z(np.radians(0.01))  # 0.01 deg about the boresight
+    q0 = matrix_to_quaternion(R0)
+    q1 = matrix_to_quaternion(scenes[1].R_moon_from_cam)
+    p0 = scenes[0].position_moon + np.array([30.0, 40.0, 0.0])  # 50 m off
+    rows = {"image_id": np.array([0, 1, 0, 1]), "method": np.array(["core", "core", "od", "od"]),
+            "status": np.array(["ok", "cid-failed", "ok", "ok"]),
+            "x_m": np.array([p0[0], np.nan, p0[0], scenes[1].position_moon[0] + 10.0]),
+            "y_m": np.array([p0[1], np.nan, p0[1], scenes[1].position_moon[1]]),
+            "z_m": np.array([p0[2], np.nan, p0[2], scenes[1].position_moon[2]]),
+            "qw": np.array([q0[0], np.nan, np.nan, q1[0]]), "qx": np.array([q0[1], np.nan, np.nan, q1[1]]),
+            "qy": np.array([q0[2], np.nan, np.nan, q1[2]]), "qz": np.array([q0[3], np.nan, np.nan, q1[3]]),
+            "runtime_s": np.array([0.5, 0.2, 0.0, 0.0])}
+    atomic_write_table(tmp_path / "est.parquet", rows)
+    metrics = score_estimates(tmp_path / "est.parquet", tmp_path)
+    core, od = metrics["core"], metrics["od"]
+    assert core["images"] == 2 and core["with_pose"] == 1 and core["statuses"] == {"cid-failed": 1, "ok": 1}
+    assert core["position_error_m"]["mean"] == pytest.approx(50.0)
+    assert core["angular_error_deg"]["median"] == pytest.approx(0.01, rel=1e-6)
+    assert od["position_error_m"]["count"] == 2
+    assert od["position_error_m"]["rms"] == pytest.approx(np.sqrt((50.0 ** 2 + 10.0 ** 2) / 2))
+    assert od["angular_error_deg"]["count"] == 1  # the od row without an attitude counts for position only
