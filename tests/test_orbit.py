@@ -9,7 +9,6 @@ from __future__ import annotations
 import datetime
 import json
 import math
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -56,15 +55,8 @@ CRESENT = dict(a_m=1837.7e3, e=3.8e-4, i_rad=math.radians(90), raan_rad=math.rad
                argp_rad=math.radians(295), nu_rad=math.radians(91))
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _isolated_cache(tmp_path_factory):
-    old = os.environ.get("STELLA_CACHE_DIR")
-    os.environ["STELLA_CACHE_DIR"] = str(tmp_path_factory.mktemp("stella-cache"))
-    yield
-    if old is None:
-        os.environ.pop("STELLA_CACHE_DIR", None)
-    else:
-        os.environ["STELLA_CACHE_DIR"] = old
+# Each module builds the default kernels into a fresh cache folder (tests/conftest.py).
+pytestmark = pytest.mark.usefixtures("isolated_stella_cache")
 
 
 def write_config(folder: Path, name: str = "small.yaml", **changes) -> Path:

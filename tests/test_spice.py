@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import datetime
 import math
-import os
 from pathlib import Path
 
 import numpy as np
@@ -40,15 +39,8 @@ EPOCHS_UTC = ["1995-06-01T00:00:00", "2001-03-15T06:00:00", "2010-09-01T12:00:00
               "2025-02-20T00:00:00", "2033-11-11T18:30:00", "2045-07-04T00:00:00"]
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _isolated_cache(tmp_path_factory):
-    old = os.environ.get("STELLA_CACHE_DIR")
-    os.environ["STELLA_CACHE_DIR"] = str(tmp_path_factory.mktemp("stella-cache"))
-    yield
-    if old is None:
-        os.environ.pop("STELLA_CACHE_DIR", None)
-    else:
-        os.environ["STELLA_CACHE_DIR"] = old
+# Each module builds the default kernels into a fresh cache folder (tests/conftest.py).
+pytestmark = pytest.mark.usefixtures("isolated_stella_cache")
 
 
 @pytest.fixture
