@@ -116,6 +116,36 @@ def print_table(noise: float, summary: dict) -> None:
               f"{s['runtime_s']['p95']:>9.3f}  {s['statuses']}")
 
 
+def plot_sweep(results: dict, path: Path) -> None:
+    """Position error against detection noise, core vs oracle (median and p95)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    levels = sorted(results["levels"], key=float)
+    noise = [float(k) for k in levels]
+    fig, ax = plt.subplots(figsize=(6.0, 4.0), dpi=110)
+    styles = {"core": ("tab:blue", "-"), "oracle": ("tab:gray", "--"),
+              "core (attitude held)": ("tab:orange", "-"), "oracle (attitude held)": ("tab:brown", "--")}
+    for method, (colour, line) in styles.items():
+        if method not in results["levels"][levels[0]]:
+            continue
+        med = [results["levels"][k][method]["position_error_m"]["median"] for k in levels]
+        p95 = [results["levels"][k][method]["position_error_m"]["p95"] for k in levels]
+        ax.plot(noise, med, line, color=colour, marker="o", label=f"{method} median")
+        ax.plot(noise, p95, line, color=colour, marker="^", alpha=0.45, label=f"{method} p95")
+    ax.set_xlabel("detection noise on x, y, a, b (px)")
+    ax.set_ylabel("position error (m)")
+    ax.set_title(f"STELLA-core, {results['config']['scenes']} scenes per level")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--catalogue", type=Path, default=None, help="catalogue.parquet (default: synthetic, cached)")
@@ -129,7 +159,12 @@ def main() -> None:
                         help="override a LocateConfig value, e.g. --set rematch_iterations=0")
     parser.add_argument("--hold-attitude", action="store_true", help="also run with the attitude held at the prior")
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "locate.json")
+    parser.add_argument("--plot", type=Path, default=None, help="also draw the noise sweep to this PNG")
+    parser.add_argument("--plot-only", action="store_true", help="redraw --plot from an existing --out JSON")
     args = parser.parse_args()
+    if args.plot_only:
+        plot_sweep(json.loads(args.out.read_text()), args.plot or Path("locate_noise.png"))
+        return
     threadpool_limits(1)  # one core per image, as the target says
 
     catalogue = args.catalogue or default_catalogue()
@@ -176,6 +211,9 @@ def main() -> None:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2) + "\n")
     print(f"\nwrote {args.out}")
+    if args.plot:
+        plot_sweep(results, args.plot)
+        print(f"wrote {args.plot}")
 
 
 if __name__ == "__main__":
