@@ -195,9 +195,16 @@ def validate_catalogue_table(table: pa.Table, source: str | Path = "catalogue") 
         if col.null_count:
             row = _first_bad_row(col.is_null().to_numpy(zero_copy_only=False))
             raise InputError(f"{source}: column '{name}', row {row}: missing value")
+        if name == "crater_id" and not pa.types.is_integer(col.type):
+            raise InputError(f"{source}: column 'crater_id' has type {col.type}, expected int64")
         if col.type != wanted:
             table = table.set_column(table.column_names.index(name), name, col.cast(wanted))
     arrays = catalogue_arrays(table)
+    for name in REQUIRED_COLUMNS[1:]:
+        values = table[name].to_numpy()
+        if not np.all(np.isfinite(values)):
+            row = _first_bad_row(~np.isfinite(values))
+            raise InputError(f"{source}: column '{name}', row {row}: value {float(values[row])!r} is not finite")
     ids = arrays.crater_id
     if ids.size and np.unique(ids).size != ids.size:
         _, first = np.unique(ids, return_index=True)

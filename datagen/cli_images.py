@@ -39,7 +39,7 @@ def render_command(
     dem: Optional[Path] = typer.Option(None, "--dem", help="Base DEM instead of the catalogue's own."),
     force: bool = typer.Option(False, "--force", help="Redraw images that already exist."),
     workers: int = typer.Option(1, "--workers", min=1, help="Worker processes on this machine."),
-    ray: bool = typer.Option(False, "--ray", help="Distribute over a Ray cluster (pip install '.[cluster]')."),
+    ray: bool = typer.Option(False, "--ray", help="Distribute over a Ray cluster (pip install '.\\[cluster]')."),
     limit: Optional[int] = typer.Option(None, "--limit", min=0, help="Render only the first N poses."),
 ) -> None:
     """Render every pose (resumable: existing images are kept unless --force)."""
@@ -63,7 +63,8 @@ def render_command(
         "datagen render", config=to_mapping(render_config), seeds={"render": render_config.seed}, inputs=inputs,
         counts={"rendered": result.rendered, "kept_existing": result.skipped_existing, "failed": len(result.failed)},
         seconds_per_image=result.seconds_per_image, wall_s=result.wall_s, workers=workers))
-    typer.echo(f"rendered {result.rendered} images ({result.seconds_per_image:.2f} s/image), "
+    rate = f" ({result.seconds_per_image:.2f} s/image)" if result.rendered else ""
+    typer.echo(f"rendered {result.rendered} images{rate}, "
                f"kept {result.skipped_existing} existing, {len(result.failed)} failed -> {out / 'images'}")
 
 

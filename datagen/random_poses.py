@@ -42,10 +42,8 @@ POSE_COLUMNS = ("image_id", "epoch_utc", "et_s", "x_m", "y_m", "z_m", "qw", "qx"
 REQUIRED_POSE_COLUMNS = ("image_id", "x_m", "y_m", "z_m", "qw", "qx", "qy", "qz")
 SUN_COLUMNS = ("sun_x", "sun_y", "sun_z")
 
-#: Nominal epoch of random poses; TDB - UTC = 69.184 s in 2025 (37 leap seconds + 32.184 s).
+#: Nominal epoch of random poses (pose k is stamped k seconds later).
 RANDOM_BASE_EPOCH_UTC = "2025-01-01T00:00:00"
-_J2000_UTC = _dt.datetime(2000, 1, 1, 11, 58, 55, 816000)
-_TDB_MINUS_UTC_2025_S = 69.184
 
 
 @dataclass(frozen=True)
@@ -91,6 +89,8 @@ def poses_from_table(table: pa.Table, source: str | Path = "poses") -> PoseSet:
             raise InputError(f"{source}: missing column '{name}'")
 
     def column(name: str, allow_nan: bool = False) -> np.ndarray:
+        if not (pa.types.is_floating(table[name].type) or pa.types.is_integer(table[name].type)):
+            raise InputError(f"{source}: column '{name}' has type {table[name].type}, expected float64")
         try:
             values = np.asarray(table[name].to_numpy(zero_copy_only=False), dtype=float)
         except (TypeError, ValueError, pa.ArrowInvalid):
@@ -113,6 +113,12 @@ def poses_from_table(table: pa.Table, source: str | Path = "poses") -> PoseSet:
         row = int(np.flatnonzero(image_id < 0)[0])
         raise InputError(f"{source}: column 'image_id', row {row}: value {int(image_id[row])} is negative")
     position = np.column_stack([column("x_m"), column("y_m"), column("z_m")]) if len(table) else np.zeros((0, 3))
+    inside = np.linalg.norm(position, axis=1) <= MOON_RADIUS_M
+    if inside.any():
+        row = int(np.flatnonzero(inside)[0])
+        raise InputError(f"{source}: columns 'x_m..z_m', row {row}: camera at radius "
+                         f"{float(np.linalg.norm(position[row])):.1f} m is not above the Moon's "
+                         f"{MOON_RADIUS_M:.0f} m sphere (positions are MOON_FIXED metres)")
     q = np.column_stack([column(c) for c in ("qw", "qx", "qy", "qz")]) if len(table) else np.zeros((0, 4))
     norm = np.linalg.norm(q, axis=1)
     bad = np.abs(norm - 1.0) > 1e-6
@@ -177,10 +183,18 @@ class RandomPoseConfig:
 
 
 def _utc_plus_seconds(base_utc: str, seconds: np.ndarray) -> tuple[list[str], np.ndarray]:
+    """UTC stamps ``base + seconds`` and their ephemeris times (SPICE leap seconds of the default pool).
+
+    Over the span of a dataset's stamps (hours) no leap second falls and TDB - UTC changes by
+    microseconds, so ``et = et(base) + seconds``.
+    """
+    from datagen.spice import kernel_pool
+
     base = _dt.datetime.fromisoformat(base_utc)
     stamps = [(base + _dt.timedelta(seconds=float(s))).strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3] for s in seconds]
-    et = np.array([(base - _J2000_UTC).total_seconds() + _TDB_MINUS_UTC_2025_S + float(s) for s in seconds])
-    return stamps, et
+    with kernel_pool() as pool:
+        et0 = pool.utc_to_et(base_utc)
+    return stamps, et0 + np.asarray(seconds, dtype=float)
 
 
 def sample_random_poses(config: RandomPoseConfig, n_poses: int, rng: np.random.Generator,

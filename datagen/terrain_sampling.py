@@ -101,7 +101,8 @@ def synthetic_catalogue_path(config: SyntheticWorldConfig, cache_dir: str | Path
     terrain = Terrain.from_catalogue(table)
     table = apply_rim_correction(table, terrain, progress=progress)
     atomic_write_json(path.with_name(path.stem + ".meta.json"),
-                      {"source": "synthetic", "synthetic": info, "dem": terrain.dem_name, "key": json.loads(key)})
+                      {"source": "synthetic", "frame": "MOON_FIXED", "synthetic": info, "dem": terrain.dem_name,
+                       "key": json.loads(key)})
     atomic_write_table(path, table)
     return path
 

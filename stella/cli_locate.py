@@ -10,6 +10,19 @@ import typer
 from stella.config import load_config
 
 
+def _check_range(flag: str, value: float, low: float | None, high: float | None, upper_open: bool = False) -> None:
+    """One-line error (exit 2) for a flag value outside its range, NaN included."""
+    import math
+
+    from stella.errors import InputError
+
+    ok = math.isfinite(value) and (low is None or value >= low) and \
+        (high is None or (value < high if upper_open else value <= high))
+    if not ok:
+        bounds = f"[{low}, {high})" if upper_open else f">= {low}" if high is None else f"[{low}, {high}]"
+        raise InputError(f"{flag}: value {value!r} must be {bounds}")
+
+
 def register(app: typer.Typer) -> None:
     """Add the STELLA-core commands to the ``stella`` app."""
 
@@ -20,7 +33,7 @@ def register(app: typer.Typer) -> None:
         catalogue: Path = typer.Option(..., help="catalogue.parquet"),
         camera: Path = typer.Option(..., help="camera.json"),
         out: Path = typer.Option(..., help="estimates.parquet to write"),
-        workers: int = typer.Option(1, min=1, help="worker processes"),
+        workers: int = typer.Option(1, help="worker processes (>= 1)"),
         min_inliers: List[int] = typer.Option([], "--min-inliers", help="also write method core-X rows (repeatable)"),
         config: Optional[Path] = typer.Option(None, help="YAML with 'identify', 'pose' and 'min_axis_px' sections"),
         set_: List[str] = typer.Option([], "--set", help="override a config value, e.g. identify.epsilon=15"),
@@ -28,6 +41,7 @@ def register(app: typer.Typer) -> None:
         """Identify craters (PECAN) and estimate each image's pose (robust PnC)."""
         from stella.locate import LocateConfig, locate_files
 
+        _check_range("--workers", workers, 1, None)
         cfg = load_config(LocateConfig, config, set_)
         counts = locate_files(detections, priors, catalogue, camera, out, cfg, min_inliers=min_inliers,
                               workers=workers)
@@ -37,15 +51,18 @@ def register(app: typer.Typer) -> None:
     def simulate_command(
         dataset: Path = typer.Option(..., help="dataset folder with gt_ellipses.parquet, poses.parquet and camera.json"),
         out: Path = typer.Option(..., help="detections.parquet to write"),
-        noise_px: float = typer.Option(1.0, min=0.0, help="Gaussian noise on x, y, a, b (px)"),
-        outlier_fraction: float = typer.Option(0.2, min=0.0, max=0.99, help="fraction of detections that are spurious"),
-        miss_fraction: float = typer.Option(0.2, min=0.0, max=0.99, help="fraction of craters not detected"),
+        noise_px: float = typer.Option(1.0, help="Gaussian noise on x, y, a, b (px, >= 0)"),
+        outlier_fraction: float = typer.Option(0.2, help="fraction of detections that are spurious, in [0, 1)"),
+        miss_fraction: float = typer.Option(0.2, help="fraction of craters not detected, in [0, 1)"),
         seed: int = typer.Option(0, help="random seed"),
     ) -> None:
         """Detections from the ground truth: noise, spurious and missed craters (paper's geometry-only setting)."""
         from stella.datasets import simulate_dataset_detections
         from stella.simulate import DetectionNoise
 
+        _check_range("--noise-px", noise_px, 0.0, None)
+        _check_range("--outlier-fraction", outlier_fraction, 0.0, 1.0, upper_open=True)
+        _check_range("--miss-fraction", miss_fraction, 0.0, 1.0, upper_open=True)
         n = simulate_dataset_detections(dataset, out, DetectionNoise(noise_px, outlier_fraction, miss_fraction), seed)
         typer.echo(f"{n} detections -> {out}")
 
@@ -66,12 +83,14 @@ def register(app: typer.Typer) -> None:
     def priors_command(
         dataset: Path = typer.Option(..., help="dataset folder (or poses.parquet) with the true poses"),
         out: Path = typer.Option(..., help="priors.parquet to write"),
-        sigma_pos_m: float = typer.Option(11_000.0, min=0.0, help="half-width of the per-axis position box, m"),
-        sigma_att_deg: float = typer.Option(0.02, min=0.0, help="bound on each attitude-perturbation component, deg"),
+        sigma_pos_m: float = typer.Option(11_000.0, help="half-width of the per-axis position box, m (>= 0)"),
+        sigma_att_deg: float = typer.Option(0.02, help="bound on each attitude-perturbation component, deg (>= 0)"),
         seed: int = typer.Option(0, help="random seed"),
     ) -> None:
         """Priors drawn uniformly within the bounds around the true poses (paper section 5.1)."""
         from stella.datasets import make_dataset_priors
 
+        _check_range("--sigma-pos-m", sigma_pos_m, 0.0, None)
+        _check_range("--sigma-att-deg", sigma_att_deg, 0.0, None)
         n = make_dataset_priors(dataset, out, sigma_pos_m, sigma_att_deg, seed)
         typer.echo(f"{n} priors -> {out}")

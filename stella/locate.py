@@ -108,8 +108,21 @@ def locate_image(detections: np.ndarray, prior: PosePrior, index, camera: Camera
 
 
 # ----------------------------------------------------------------------------- files
+def _image_ids(table: pa.Table, path: Path) -> np.ndarray:
+    column = table.column("image_id")
+    if not pa.types.is_integer(column.type):
+        raise InputError(f"{path}: column 'image_id' has type {column.type}, expected int64")
+    if column.null_count:
+        row = int(np.flatnonzero(np.asarray(column.is_null().to_numpy(zero_copy_only=False)))[0])
+        raise InputError(f"{path}: column 'image_id', row {row}: value is missing")
+    return np.asarray(column.to_numpy(zero_copy_only=False)).astype(np.int64)
+
+
 def _finite_column(table: pa.Table, name: str, path: Path) -> np.ndarray:
-    values = np.asarray(table.column(name).to_numpy(zero_copy_only=False), dtype=float)
+    column = table.column(name)
+    if not (pa.types.is_floating(column.type) or pa.types.is_integer(column.type)):
+        raise InputError(f"{path}: column '{name}' has type {column.type}, expected float64")
+    values = np.asarray(column.to_numpy(zero_copy_only=False), dtype=float)
     bad = ~np.isfinite(values)
     if bad.any():
         row = int(np.flatnonzero(bad)[0])
@@ -124,7 +137,7 @@ def read_detections(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """
     path = Path(path)
     table = read_table(path, DETECTION_COLUMNS)
-    image_id = np.asarray(table.column("image_id").to_numpy(zero_copy_only=False)).astype(np.int64)
+    image_id = _image_ids(table, path)
     ellipses = np.column_stack([_finite_column(table, name, path) for name in DETECTION_COLUMNS[1:]])
     for k, name in ((2, "a_px"), (3, "b_px")):
         bad = ellipses[:, k] <= 0
@@ -136,6 +149,11 @@ def read_detections(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         row = int(np.flatnonzero(bad)[0])
         raise InputError(f"{path}: column 'b_px', row {row}: value {float(ellipses[row, 3])!r} exceeds a_px "
                          f"{float(ellipses[row, 2])!r} (CONVENTIONS.md: a_px >= b_px)")
+    bad = (ellipses[:, 4] < 0) | (ellipses[:, 4] >= np.pi)
+    if bad.any():
+        row = int(np.flatnonzero(bad)[0])
+        raise InputError(f"{path}: column 'theta_rad', row {row}: value {float(ellipses[row, 4])!r} is outside "
+                         "[0, pi) (CONVENTIONS.md)")
     return image_id, ellipses
 
 
@@ -143,7 +161,7 @@ def read_priors(path: str | Path) -> dict[int, PosePrior]:
     """Read and validate ``priors.parquet`` -> {image_id: PosePrior}."""
     path = Path(path)
     table = read_table(path, PRIOR_COLUMNS)
-    image_id = np.asarray(table.column("image_id").to_numpy(zero_copy_only=False)).astype(np.int64)
+    image_id = _image_ids(table, path)
     values = {name: _finite_column(table, name, path) for name in PRIOR_COLUMNS[1:]}
     for name in ("sigma_pos_m", "sigma_att_deg"):
         bad = values[name] < 0
@@ -237,7 +255,7 @@ def _matches_table(results: Sequence[tuple[int, PoseEstimate]]) -> pa.Table:
         crater_id.extend(est.matched_crater_id.tolist())
         residual.extend(est.residuals.tolist() if est.residuals.size == k else [math.nan] * k)
     return pa.table({"image_id": pa.array(image_id, pa.int64()), "detection_index": pa.array(det_index, pa.int64()),
-                     "crater_id": pa.array(crater_id, pa.int64()), "residual": pa.array(residual, pa.float64())})
+                     "crater_id": pa.array(crater_id, pa.int64()), "residual_px": pa.array(residual, pa.float64())})
 
 
 def locate_files(detections_path: str | Path, priors_path: str | Path, catalogue_path: str | Path,

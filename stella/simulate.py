@@ -49,6 +49,7 @@ def canonical_ellipses(ellipses: np.ndarray, min_axis_px: float = 1e-3) -> np.nd
     e[swap, 2], e[swap, 3] = e[swap, 3], e[swap, 2].copy()
     e[swap, 4] += np.pi / 2
     e[:, 4] = np.mod(e[:, 4], np.pi)
+    e[e[:, 4] >= np.pi, 4] = 0.0  # mod can round a tiny negative angle up to pi itself
     return e
 
 

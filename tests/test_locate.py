@@ -197,7 +197,9 @@ def test_cli_simulate_priors_and_locate(tmp_path):
     assert not (tmp_path / "estimates.parquet.parts").exists()
 
 
-def test_bad_detections_file_names_the_row(tmp_path):
+def test_bad_detections_file_names_the_row(tmp_path, capsys):
+    from stella.cli_support import run_app
+
     atomic_write_table(tmp_path / "d.parquet", {"image_id": np.array([0, 0, 1]), "x_px": np.array([1.0, np.nan, 3.0]),
                                                 "y_px": np.ones(3), "a_px": np.ones(3) * 5, "b_px": np.ones(3) * 4,
                                                 "theta_rad": np.zeros(3)})
@@ -208,10 +210,30 @@ def test_bad_detections_file_names_the_row(tmp_path):
                                                 "b_px": np.ones(3), "theta_rad": np.zeros(3)})
     with pytest.raises(InputError, match=r"column 'a_px', row 2: value -2.0 must be positive"):
         read_detections(tmp_path / "d.parquet")
-    result = CliRunner().invoke(stella_app(), ["locate", "--detections", str(tmp_path / "d.parquet"), "--priors",
-                                               str(tmp_path / "p.parquet"), "--catalogue", "c.parquet", "--camera",
-                                               "cam.json", "--out", str(tmp_path / "e.parquet")])
-    assert result.exit_code != 0
+    atomic_write_table(tmp_path / "d.parquet", {"image_id": np.array([0]), "x_px": np.ones(1), "y_px": np.ones(1),
+                                                "a_px": np.ones(1) * 5, "b_px": np.ones(1), "theta_rad": np.full(1, 4.0)})
+    with pytest.raises(InputError, match=r"column 'theta_rad', row 0: value 4.0 is outside \[0, pi\)"):
+        read_detections(tmp_path / "d.parquet")
+    atomic_write_table(tmp_path / "d.parquet", {"image_id": np.array(["a"]), "x_px": np.ones(1), "y_px": np.ones(1),
+                                                "a_px": np.ones(1) * 5, "b_px": np.ones(1), "theta_rad": np.zeros(1)})
+    with pytest.raises(InputError, match=r"column 'image_id' has type string, expected int64"):
+        read_detections(tmp_path / "d.parquet")
+    # Through the command line, with every other input valid: exit 2 and one line naming the field.
+    make_mini_dataset(tmp_path, n_images=1)
+    atomic_write_table(tmp_path / "d.parquet", {"image_id": np.array([0, 0]), "x_px": np.array([1.0, np.nan]),
+                                                "y_px": np.ones(2), "a_px": np.ones(2) * 5, "b_px": np.ones(2) * 4,
+                                                "theta_rad": np.zeros(2)})
+    assert CliRunner().invoke(stella_app(), ["make-priors", "--dataset", str(tmp_path), "--out",
+                                             str(tmp_path / "p.parquet")]).exit_code == 0
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_info:
+        run_app(stella_app(), ["locate", "--detections", str(tmp_path / "d.parquet"), "--priors",
+                               str(tmp_path / "p.parquet"), "--catalogue", str(tmp_path / "catalogue.parquet"),
+                               "--camera", str(tmp_path / "camera.json"), "--out", str(tmp_path / "e.parquet")])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and "column 'x_px', row 1" in err[0]
+    assert not (tmp_path / "e.parquet").exists()
 
 
 def test_image_without_detections_is_a_status():

@@ -29,6 +29,7 @@ from datagen.orbit import (
     generate_orbit_poses,
     initial_state_orbit_inertial,
     orbit_counts,
+    poses_table,
 )
 from datagen.pangu import read_flight_file, rotation_to_yaw_pitch_roll, yaw_pitch_roll_to_rotation
 from datagen.spice import kernel_pool
@@ -152,6 +153,36 @@ def test_moon_fixed_state_is_the_rotated_inertial_state(two_days):
     assert 95e3 < poses.altitude_m.min() and poses.altitude_m.max() < 105e3  # ~100 km, e = 3.8e-4
 
 
+def test_moon_fixed_velocity_includes_the_transport_term(two_days):
+    # v_moon = R v_inertial - omega x r_moon, R = R_moon_from_inertial. omega is computed here
+    # independently of sxform: a central difference of pxform over +-1 s gives dR/dt, and
+    # [omega]x = -(dR/dt) R^T (omega in MOON_FIXED).
+    _, poses, _, _ = two_days
+    rows = np.arange(0, poses.et_s.size, 23)
+    with kernel_pool() as pool:
+        frozen_from_j2000 = pool.rotation("J2000", "IAU_MOON", poses.reference_et_s)[0]
+
+        def moon_from_inertial(et):
+            return pool.rotation("J2000", "IAU_MOON", et) @ frozen_from_j2000.T
+
+        et = poses.et_s[rows]
+        R = moon_from_inertial(et)
+        dR = (moon_from_inertial(et + 1.0) - moon_from_inertial(et - 1.0)) / 2.0
+    omega_skew = -dR @ np.transpose(R, (0, 2, 1))
+    np.testing.assert_allclose(omega_skew, -np.transpose(omega_skew, (0, 2, 1)), atol=1e-13)
+    omega = np.column_stack([omega_skew[:, 2, 1], omega_skew[:, 0, 2], omega_skew[:, 1, 0]])
+    # IAU rate W' = 13.17635815 deg/day about the pole (+z), up to the librations' terms (< 1 %).
+    w_rate = math.radians(13.17635815) / 86400.0
+    np.testing.assert_allclose(omega[:, 2], w_rate, rtol=1e-2)
+    assert np.all(np.linalg.norm(omega[:, :2], axis=1) < 1e-2 * w_rate)
+    r_moon, v_moon = poses.position_moon_m[rows], poses.velocity_moon_m_s[rows]
+    np.testing.assert_allclose(np.einsum("kij,kj->ki", R, poses.position_inertial_m[rows]), r_moon, atol=1e-4)
+    rotated = np.einsum("kij,kj->ki", R, poses.velocity_inertial_m_s[rows])
+    transport = -np.cross(omega, r_moon)
+    assert np.linalg.norm(transport, axis=1).max() > 4.8  # |omega x r| up to 4.9 m/s at the equator (polar orbit)
+    np.testing.assert_allclose(v_moon - rotated, transport, atol=1e-3)
+
+
 def test_every_pose_is_40_deg_off_nadir_and_leans_forward(two_days):
     _, poses, _, _ = two_days
     R = poses.R_moon_from_cam
@@ -179,6 +210,20 @@ def test_sun_filter_keeps_sunlit_ground_points_only(two_days):
     np.testing.assert_allclose(np.linalg.norm(ground, axis=1), MOON_RADIUS_M, rtol=1e-12)
     phi = np.degrees(np.arccos(np.clip(np.sum(ground * poses.sun_moon, 1) / MOON_RADIUS_M, -1, 1)))
     np.testing.assert_allclose(phi, poses.solar_angle_deg, atol=1e-6)
+    # ... and without the code's ground point: the boresight of each written pose (quaternion
+    # -> R[:, 2]) intersected with the 1737.4 km sphere here, against the written Sun columns.
+    table = poses_table(poses)
+    assert table.num_rows > 200
+    column = lambda *names: np.column_stack([table[c].to_numpy() for c in names])  # noqa: E731
+    r = column("x_m", "y_m", "z_m")
+    boresight = quaternion_to_matrix(column("qw", "qx", "qy", "qz"))[:, :, 2]
+    b = np.sum(r * boresight, 1)
+    t = -b - np.sqrt(b * b - (np.sum(r * r, 1) - 1737.4e3 ** 2))  # nearer root of |r + t d| = R
+    hit = r + t[:, None] * boresight
+    sun = column("sun_x", "sun_y", "sun_z")
+    cos_phi = np.sum(hit * sun, 1) / (np.linalg.norm(hit, axis=1) * np.linalg.norm(sun, axis=1))
+    sin_phi = np.linalg.norm(np.cross(hit, sun), axis=1) / (np.linalg.norm(hit, axis=1) * np.linalg.norm(sun, axis=1))
+    np.testing.assert_allclose(np.degrees(np.arctan2(sin_phi, cos_phi)), table["solar_angle_deg"].to_numpy(), atol=1e-6)
     # A hemisphere bisects the (nearly) great circle of footprints: about half are kept.
     counts = orbit_counts(poses)
     assert abs(counts["kept"] / counts["epochs_propagated"] - 0.5) < 0.03
