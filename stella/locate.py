@@ -10,6 +10,7 @@ again, so an interrupted run loses at most one chunk.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -26,7 +27,7 @@ from tqdm import tqdm
 from stella.errors import InputError
 from stella.geometry import Camera, matrix_to_quaternion, quaternion_to_matrix
 from stella.identify import IdentifyConfig, effective_epsilon, identify_craters, match_at_position
-from stella.io import atomic_write_json, atomic_write_table, build_manifest, read_table
+from stella.io import atomic_write_json, atomic_write_table, build_manifest, read_json, read_table, sha256_file
 from stella.pose import PoseConfig, estimate_pose
 from stella.types import CraterSet, PoseEstimate, PosePrior, failed_estimate
 
@@ -281,6 +282,17 @@ def locate_files(detections_path: str | Path, priors_path: str | Path, catalogue
 
     parts = out_path.with_name(out_path.name + ".parts")
     parts.mkdir(parents=True, exist_ok=True)
+    # Finished chunks are reused only by a run with the same inputs and settings.
+    run_key = {"config": dataclasses.asdict(config), "min_inliers": list(min_inliers),
+               "inputs": {name: sha256_file(p) for name, p in (("detections", detections_path), ("priors", priors_path),
+                                                              ("catalogue", catalogue_path), ("camera", camera_path))}}
+    key_file = parts / "run.json"
+    if key_file.is_file() and read_json(key_file) != json.loads(json.dumps(run_key)):
+        for stale in parts.glob("*.parquet"):
+            stale.unlink()
+        if progress:
+            tqdm.write(f"note: {parts} came from other inputs or settings; starting again")
+    atomic_write_json(key_file, run_key)
     done: set[int] = set()
     for part in sorted(parts.glob("part-*.parquet")):
         done.update(int(i) for i in pq.read_table(part, columns=["image_id"]).column("image_id").to_pylist())
@@ -330,7 +342,7 @@ def locate_files(detections_path: str | Path, priors_path: str | Path, catalogue
                                          "p95": float(np.percentile(runtimes, 95)) if runtimes.size else None},
                               min_inliers=list(min_inliers), workers=workers)
     atomic_write_json(out_path.with_name(out_path.stem + ".manifest.json"), manifest)
-    for p in parts.glob("*.parquet"):
+    for p in [*parts.glob("*.parquet"), key_file]:
         p.unlink()
     parts.rmdir()
     return counts

@@ -291,3 +291,43 @@ def test_metrics_against_hand_computed_errors(tmp_path):
     assert od["position_error_m"]["count"] == 2
     assert od["position_error_m"]["rms"] == pytest.approx(np.sqrt((50.0 ** 2 + 10.0 ** 2) / 2))
     assert od["angular_error_deg"]["count"] == 1  # the od row without an attitude counts for position only
+
+
+def test_locate_resumes_and_restarts_on_new_settings(tmp_path):
+    import dataclasses
+
+    import pyarrow as pa
+
+    from stella.io import sha256_file
+    from stella.locate import LocateConfig, locate_files
+
+    make_mini_dataset(tmp_path, n_images=3)
+    runner = CliRunner()
+    assert runner.invoke(stella_app(), ["simulate-detections", "--dataset", str(tmp_path), "--out",
+                                        str(tmp_path / "det.parquet")]).exit_code == 0
+    assert runner.invoke(stella_app(), ["make-priors", "--dataset", str(tmp_path), "--out",
+                                        str(tmp_path / "pri.parquet")]).exit_code == 0
+    args = (tmp_path / "det.parquet", tmp_path / "pri.parquet", tmp_path / "catalogue.parquet",
+            tmp_path / "camera.json", tmp_path / "est.parquet")
+    locate_files(*args, chunk_size=1, progress=False)
+    full = pq.read_table(tmp_path / "est.parquet").to_pydict()
+    first_row = {k: [v[0]] for k, v in full.items()}
+    first_row["n_matches"] = [12345]  # marks the chunk as the interrupted run's
+
+    def interrupted_run(settings: LocateConfig) -> None:
+        """What a run with these settings leaves behind when stopped after image 0."""
+        parts = tmp_path / "est.parquet.parts"
+        parts.mkdir()
+        key = {"config": dataclasses.asdict(settings), "min_inliers": [],
+               "inputs": {n: sha256_file(p) for n, p in zip(("detections", "priors", "catalogue", "camera"), args[:4])}}
+        atomic_write_json(parts / "run.json", key)
+        atomic_write_table(parts / "part-000000.parquet", pa.table(first_row))
+
+    interrupted_run(LocateConfig())
+    locate_files(*args, chunk_size=1, progress=False)  # same settings: resumes, keeps image 0's chunk
+    resumed = pq.read_table(tmp_path / "est.parquet").to_pydict()
+    assert resumed["n_matches"][0] == 12345 and resumed["n_matches"][1:] == full["n_matches"][1:]
+    interrupted_run(LocateConfig())
+    locate_files(*args, config=LocateConfig(min_axis_px=2.0), chunk_size=1, progress=False)  # other settings
+    again = pq.read_table(tmp_path / "est.parquet").to_pydict()
+    assert again["n_matches"][0] == full["n_matches"][0]
