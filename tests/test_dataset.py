@@ -14,11 +14,16 @@ from typer.testing import CliRunner
 from datagen import cli_images
 from datagen.dataset import SplitConfig, load_dataset_config, make_split
 from datagen.random_poses import RandomPoseConfig, poses_from_table, sample_random_poses
+from datagen.spice import kernel_pool
 from stella.errors import InputError
 from stella.geometry import MOON_RADIUS_M, boresight_sphere_intersection, off_nadir_angle
 from stella.io import read_table
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+# Pose tables stamp et_s through the SPICE pool in-process: build the default kernels into a
+# fresh cache folder (tests/conftest.py), never the user's.
+pytestmark = pytest.mark.usefixtures("isolated_stella_cache")
 
 
 def make_app() -> typer.Typer:
@@ -112,6 +117,27 @@ def test_masks_command_names_a_corrupt_image_and_preview_draws(smoke, tmp_path):
     n_craters = ours["image_id"].count(0)
     coloured = np.abs(drawn[..., 2].astype(int) - drawn[..., 0].astype(int)) > 60
     assert (coloured.sum() > 0) == (n_craters > 0)
+    assert n_craters >= 5
+    # The drawing sits on the ground truth: the pixel nearest each GT centre has the centre dot's
+    # colour (preview.CENTRE_COLOUR_BGR = (60, 60, 255): red, little green; the outline is yellow,
+    # (40, 220, 255)), and the coloured pixels lie on a GT outline or centre dot.
+    rows = [i for i, image_id in enumerate(ours["image_id"]) if image_id == 0]
+    ellipses = np.array([[ours[c][i] for c in ("x_px", "y_px", "a_px", "b_px", "theta_rad")] for i in rows])
+    cx, cy = np.rint(ellipses[:, 0]).astype(int), np.rint(ellipses[:, 1]).astype(int)
+    in_image = (cx >= 0) & (cx < 64) & (cy >= 0) & (cy < 64)
+    assert in_image.sum() >= 5
+    centre_pixels = drawn[cy[in_image], cx[in_image]].astype(int)  # BGR
+    centre_coloured = (centre_pixels[:, 2] > 150) & (centre_pixels[:, 1] < 150)
+    assert centre_coloured.mean() >= 0.9, centre_pixels
+    phase = np.linspace(0.0, 2.0 * np.pi, 360, endpoint=False)
+    marks = [ellipses[:, :2]]  # the centre dots, then points on every outline
+    for x, y, a, b, t in ellipses:
+        marks.append(np.column_stack([x + a * np.cos(phase) * np.cos(t) - b * np.sin(phase) * np.sin(t),
+                                      y + a * np.cos(phase) * np.sin(t) + b * np.sin(phase) * np.cos(t)]))
+    marks = np.vstack(marks)
+    v, u = np.nonzero(coloured)
+    distance = np.min(np.hypot(u[:, None] - marks[None, :, 0], v[:, None] - marks[None, :, 1]), axis=1)
+    assert np.mean(distance <= 1.5) >= 0.95 and distance.max() < 2.5, (np.mean(distance <= 1.5), distance.max())
 
 
 def test_bad_config_value_is_one_line_naming_the_field(tmp_path):
@@ -150,6 +176,21 @@ def test_random_poses_follow_the_cresent_plus_recipe():
     assert (phi >= 20.0).all() and (phi <= 60.0).all()
     again = sample_random_poses(config, 40, np.random.default_rng(1))
     assert again.equals(table)
+
+
+def test_random_pose_et_is_the_ephemeris_time_of_its_utc_stamp(smoke):
+    # CONVENTIONS.md "Time": et_s is SPICE ET (TDB s past J2000) of epoch_utc, through the pool's
+    # leap seconds (2025: ET - UTC = 69.184 s + the TDB - TT term, < 2 ms).
+    _, _, out, _ = smoke
+    tables = [read_table(out / "poses.parquet"),
+              sample_random_poses(RandomPoseConfig(), 5, np.random.default_rng(2)),
+              sample_random_poses(RandomPoseConfig(), 3, np.random.default_rng(3), first_image_id=9590)]
+    with kernel_pool() as pool:
+        for table in tables:
+            assert table.num_rows > 0
+            expected = np.array([pool.utc_to_et(utc) for utc in table["epoch_utc"].to_pylist()])
+            error = np.abs(table["et_s"].to_numpy() - expected)
+            assert error.max() < 1e-3, (table["epoch_utc"].to_pylist(), error)
 
 
 def test_split_is_seeded_and_complete():

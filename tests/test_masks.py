@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import cv2
 from matplotlib.path import Path
@@ -11,7 +12,9 @@ import pytest
 from pycocotools import mask as mask_utils
 
 from datagen.masks import (
+    REJECT_EMISSION,
     REJECT_OCCLUDED,
+    REJECT_RATIO,
     REJECT_RIM_OUTSIDE,
     REJECT_SMALL,
     CatalogueView,
@@ -31,6 +34,10 @@ from stella.geometry import (
     rim_points_moon,
 )
 from stella.io import read_table
+
+# Pose tables stamp et_s through the SPICE pool in-process: build the default kernels into a
+# fresh cache folder (tests/conftest.py), never the user's.
+pytestmark = pytest.mark.usefixtures("isolated_stella_cache")
 
 NO_FILTERS = MaskConfig(min_b_px=0.0, max_axis_ratio=100.0, min_rim_fraction_in_image=0.0,
                         max_emission_angle_deg=90.0, check_terrain_occlusion=False)
@@ -87,6 +94,64 @@ def test_filters_min_b_and_rim_fraction(scene):
         assert (truth.crater_id.size == 1) == kept
         if not kept:
             assert truth.rejected[REJECT_RIM_OUTSIDE] == 1
+
+
+def grazing_view(emission_deg: float, distance_m: float = 200e3, radius_m: float = 30e3):
+    """One circular crater at (lat 0, lon 0) seen from ``distance_m`` at ``emission_deg`` from its normal.
+
+    The camera looks straight at the crater centre (image centre), displaced East of the normal;
+    a circle seen at emission e images with axis ratio ~ 1 / cos(e).
+    """
+    up, north = np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0])
+    east = np.cross(north, up)
+    centre = MOON_RADIUS_M * up
+    e = math.radians(emission_deg)
+    position = centre + distance_m * (math.cos(e) * up + math.sin(e) * east)
+    z = (centre - position) / distance_m
+    y = np.cross(z, north)
+    y /= np.linalg.norm(y)
+    R = np.column_stack([np.cross(y, z), y, z])  # x = y cross z: right-handed
+    return CatalogueView.from_arrays([1], [centre], [radius_m], [radius_m], [0.0]), position, R
+
+
+GRAZING_CAMERA = Camera.from_fov(128, 128, 60.0)
+# Only the filter under test is active (min_b_px, rim fraction and terrain do not reject here).
+GRAZING_BASE = dict(min_b_px=0.0, min_rim_fraction_in_image=0.0, check_terrain_occlusion=False)
+
+
+def test_filter_max_axis_ratio_rejects_a_grazing_view():
+    cat, position, R = grazing_view(80.0)  # a / b ~ 1 / cos(80 deg) = 5.76
+    default = image_ground_truth(cat, position, R, GRAZING_CAMERA, MaskConfig(**GRAZING_BASE))
+    assert MaskConfig().max_axis_ratio == 4.0 and MaskConfig().max_emission_angle_deg == 85.0
+    assert default.crater_id.size == 0
+    assert default.rejected == {REJECT_RATIO: 1}
+    relaxed = image_ground_truth(cat, position, R, GRAZING_CAMERA, MaskConfig(max_axis_ratio=6.0, **GRAZING_BASE))
+    assert relaxed.crater_id.tolist() == [1] and REJECT_RATIO not in relaxed.rejected
+    ratio = relaxed.ellipses[0, 2] / relaxed.ellipses[0, 3]
+    assert 5.5 < ratio < 6.0
+    # The threshold itself: just below the imaged ratio rejects, just above accepts.
+    for threshold, kept in ((ratio - 0.01, False), (ratio + 0.01, True)):
+        truth = image_ground_truth(cat, position, R, GRAZING_CAMERA, MaskConfig(max_axis_ratio=threshold, **GRAZING_BASE))
+        assert (truth.crater_id.size == 1) == kept
+        assert truth.rejected.get(REJECT_RATIO, 0) == (0 if kept else 1)
+    # Seen nearer the normal (40 deg: a / b ~ 1.3) the default keeps it.
+    cat, position, R = grazing_view(40.0)
+    assert image_ground_truth(cat, position, R, GRAZING_CAMERA, MaskConfig(**GRAZING_BASE)).crater_id.tolist() == [1]
+
+
+@pytest.mark.parametrize("emission_deg, rejecting, accepting", [(87.0, None, 89.0), (80.0, 79.0, 81.0)])
+def test_filter_max_emission_angle_rejects_a_grazing_view(emission_deg, rejecting, accepting):
+    cat, position, R = grazing_view(emission_deg)
+    loose_ratio = dict(max_axis_ratio=100.0, **GRAZING_BASE)  # a / b is 19 at 87 deg
+    strict = MaskConfig(**loose_ratio) if rejecting is None else MaskConfig(max_emission_angle_deg=rejecting, **loose_ratio)
+    truth = image_ground_truth(cat, position, R, GRAZING_CAMERA, strict)  # None: the default, 85 deg
+    assert truth.crater_id.size == 0
+    assert truth.rejected == {REJECT_EMISSION: 1}
+    relaxed = image_ground_truth(cat, position, R, GRAZING_CAMERA,
+                                 MaskConfig(max_emission_angle_deg=accepting, **loose_ratio))
+    assert relaxed.crater_id.tolist() == [1] and relaxed.rejected == {}
+    assert relaxed.ellipses[0, 2] / relaxed.ellipses[0, 3] == pytest.approx(1.0 / math.cos(math.radians(emission_deg)),
+                                                                             rel=0.03)
 
 
 class _WallTerrain:
@@ -161,8 +226,8 @@ def test_coco_masks_decode_to_ellipse_interiors(tmp_path, scene):
 
 
 def test_rasterize_respects_integer_pixel_centres():
-    # Circle of radius 1.2 at (10, 10): exactly the 3x3 block plus the 4 edge neighbours' centres
-    # at distance 1 are inside; the diagonal ones (distance 1.41) are not.
+    # Circle of radius 1.2 at (10, 10): the centre pixel and its 4 edge neighbours (centres at
+    # distance 1) are inside, a plus sign of 5 pixels; the diagonal ones (distance 1.41) are not.
     mask = rasterize_ellipse(np.array([10.0, 10.0, 1.2, 1.2, 0.0]), 20, 20)
     rows, cols = np.nonzero(mask)
     assert sorted(zip(rows.tolist(), cols.tolist())) == [(9, 10), (10, 9), (10, 10), (10, 11), (11, 10)]

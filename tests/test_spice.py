@@ -187,6 +187,51 @@ def test_iau_moon_matches_the_rotation_computed_by_hand(pool):
         np.testing.assert_allclose(spice_matrix, iau_moon_from_j2000_by_hand(et), atol=1e-12, err_msg=utc)
 
 
+# pck00010.tpc as published (DOMAIN.md section 3), written out literally: degrees, d days and
+# T Julian centuries of TDB past J2000. Independent of the module's constants.
+PCK00010_E = [(125.045, -0.0529921), (250.089, -0.1059842), (260.008, 13.0120009), (176.625, 13.3407154),
+              (357.529, 0.9856003), (311.589, 26.4057084), (134.963, 13.0649930), (276.617, 0.3287146),
+              (34.226, 1.7484877), (15.134, -0.1589763), (119.743, 0.0036096), (239.961, 0.1643573),
+              (25.053, 12.9590088)]
+
+
+def pck00010_moon_angles_deg(et_s: float) -> tuple[float, float, float]:
+    """(alpha0, delta0, W) of the IAU 2009 Moon model from the published coefficients."""
+    d = et_s / 86400.0
+    T = d / 36525.0
+    E1, E2, E3, E4, E5, E6, E7, E8, E9, E10, E11, E12, E13 = (math.radians(c + r * d) for c, r in PCK00010_E)
+    sin, cos = math.sin, math.cos
+    alpha0 = (269.9949 + 0.0031 * T - 3.8787 * sin(E1) - 0.1204 * sin(E2) + 0.0700 * sin(E3) - 0.0172 * sin(E4)
+              + 0.0072 * sin(E6) - 0.0052 * sin(E10) + 0.0043 * sin(E13))
+    delta0 = (66.5392 + 0.0130 * T + 1.5419 * cos(E1) + 0.0239 * cos(E2) - 0.0278 * cos(E3) + 0.0068 * cos(E4)
+              - 0.0029 * cos(E6) + 0.0009 * cos(E7) + 0.0008 * cos(E10) - 0.0009 * cos(E13))
+    W = (38.3213 + 13.17635815 * d - 1.4e-12 * d * d
+         + 3.5610 * sin(E1) + 0.1208 * sin(E2) - 0.0642 * sin(E3) + 0.0158 * sin(E4) + 0.0252 * sin(E5)
+         - 0.0066 * sin(E6) - 0.0047 * sin(E7) - 0.0046 * sin(E8) + 0.0028 * sin(E9) + 0.0052 * sin(E10)
+         + 0.0040 * sin(E11) + 0.0019 * sin(E12) - 0.0044 * sin(E13))
+    return alpha0, delta0, W
+
+
+@pytest.mark.parametrize("utc", ["2001-03-15T06:00:00", "2025-02-20T00:00:00", "2045-07-04T00:00:00"])
+def test_iau_moon_matches_the_published_pck00010_coefficients(pool, utc):
+    et = pool.utc_to_et(utc)
+    R = pool.rotation("J2000", "IAU_MOON", et)[0]  # rows: the body axes in J2000
+    alpha0, delta0, W = (math.radians(angle) for angle in pck00010_moon_angles_deg(et))
+    # The pole (body +z) is at (alpha0, delta0); the prime meridian (body +x) is W east of the
+    # node Q = z_J2000 x pole along the body equator.
+    pole = np.array([math.cos(delta0) * math.cos(alpha0), math.cos(delta0) * math.sin(alpha0), math.sin(delta0)])
+    node = np.array([-math.sin(alpha0), math.cos(alpha0), 0.0])
+    prime_meridian = math.cos(W) * node + math.sin(W) * np.cross(pole, node)
+    assert np.linalg.norm(np.cross(R[2], pole)) < 1e-9  # the pole direction, to 1e-9 rad
+    np.testing.assert_allclose(R[2], pole, atol=1e-9)
+    np.testing.assert_allclose(R[0], prime_meridian, atol=1e-9)
+    # The same angles read back from the matrix.
+    assert math.asin(R[2, 2]) == pytest.approx(delta0, abs=1e-9)
+    assert (math.atan2(R[2, 1], R[2, 0]) - alpha0 + math.pi) % (2 * math.pi) - math.pi == pytest.approx(0.0, abs=1e-9)
+    w_read = math.atan2(R[0] @ np.cross(pole, node), R[0] @ node)
+    assert (w_read - W + math.pi) % (2 * math.pi) - math.pi == pytest.approx(0.0, abs=1e-9)
+
+
 def test_moon_me_and_pa_from_the_libration_pck():
     with kernel_pool(moon_frame="MOON_ME") as pool:
         et = np.linspace(pool.utc_to_et("2001-01-01T00:00:00"), pool.utc_to_et("2049-01-01T00:00:00"), 600)
