@@ -165,7 +165,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--variants", nargs="*", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--seeds", type=int, nargs="+", default=[7])
-    parser.add_argument("--json", type=Path, default=None, help="also write the results here")
+    parser.add_argument("--json", type=Path, default=Path(__file__).parent / "results" / "od.json",
+                        help="write the results here")
     args = parser.parse_args(argv)
     results = []
     print("| variant | seed | fixes | outliers flagged / true (false) | OD mean | median | RMS | max (m) "

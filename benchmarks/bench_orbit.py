@@ -1,12 +1,14 @@
 """Benchmark ``datagen orbit`` on the CRESENT-365 year (26,280 epochs); target < 30 s.
 
 Run: ``python benchmarks/bench_orbit.py [--config configs/cresent365.yaml] [--repeat 3]``.
-Prints the time of each stage (best of ``--repeat``) and the whole run with files written.
+Prints the time of each stage (best of ``--repeat``) and the whole run with files written, and
+writes them to ``benchmarks/results/orbit.json``.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import tempfile
 import time
 from pathlib import Path
@@ -34,6 +36,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", default=str(REPO / "configs" / "cresent365.yaml"))
     parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "orbit.json")
     args = parser.parse_args()
     config = load_orbit_config(args.config)
 
@@ -61,6 +64,11 @@ def main() -> None:
     print(f"  {'kernel_pool load + clear':32s} {load_s:7.3f} s")
     for name, seconds in stages.items():
         print(f"  {name:32s} {seconds:7.3f} s")
+    result = {"epochs": int(et.size), "counts": counts, "kernel_pool_load_s": load_s, "stages_s": stages,
+              "target_s": 30.0, "meets_target": stages["run_orbit (with files)"] < 30.0}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2, default=float) + "\n")
+    print(f"wrote {args.out}")
 
 
 if __name__ == "__main__":
