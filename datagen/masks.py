@@ -244,8 +244,12 @@ def ellipse_bbox_px(ellipse: np.ndarray) -> tuple[float, float, float, float]:
 
 
 def rasterize_ellipse(ellipse: np.ndarray, width_px: int, height_px: int) -> np.ndarray:
-    """Binary mask (H, W) uint8 of the pixels whose centres (integer coordinates) lie inside the ellipse."""
-    mask = np.zeros((height_px, width_px), dtype=np.uint8)
+    """Binary mask (H, W) uint8 of the pixels whose centres (integer coordinates) lie inside the ellipse.
+
+    The array is column-major (Fortran order), the layout COCO's RLE encoder reads, so encoding
+    needs no full-frame copy; only the ellipse's bounding box is evaluated.
+    """
+    mask = np.zeros((height_px, width_px), dtype=np.uint8, order="F")
     x0, x1, y0, y1 = ellipse_bbox_px(ellipse)
     c0, c1 = max(int(math.ceil(x0)), 0), min(int(math.floor(x1)), width_px - 1)
     r0, r1 = max(int(math.ceil(y0)), 0), min(int(math.floor(y1)), height_px - 1)
@@ -274,9 +278,11 @@ def coco_annotations_for_image(image_id: int, crater_id: np.ndarray, ellipses: n
     next_id = first_annotation_id
     for k, (cid, ell) in enumerate(zip(crater_id, ellipses)):
         mask = rasterize_ellipse(ell, camera.width_px, camera.height_px)
-        if not mask.any():
+        if not mask.any():  # (a full-frame scan, but a cheap one next to a copy)
             continue
-        rle = mask_utils.encode(np.asfortranarray(mask))
+        if not mask.flags.f_contiguous:  # rasterize_ellipse already builds it column-major
+            mask = np.asfortranarray(mask)
+        rle = mask_utils.encode(mask)
         area = float(mask_utils.area(rle))
         bbox = [float(v) for v in mask_utils.toBbox(rle)]
         counts = rle["counts"].decode("ascii") if isinstance(rle["counts"], bytes) else rle["counts"]
