@@ -26,6 +26,7 @@ from tqdm import tqdm
 
 from stella.errors import InputError
 from stella.geometry import Camera, matrix_to_quaternion, quaternion_to_matrix
+from datagen.random_poses import read_camera
 from stella.identify import IdentifyConfig, effective_epsilon, identify_craters, match_at_position
 from stella.io import atomic_write_json, atomic_write_table, build_manifest, read_json, read_table, sha256_file
 from stella.pose import PoseConfig, estimate_pose
@@ -185,13 +186,6 @@ def read_priors(path: str | Path) -> dict[int, PosePrior]:
             for k, i in enumerate(image_id)}
 
 
-def read_camera(path: str | Path) -> Camera:
-    """Read ``camera.json``."""
-    from datagen.random_poses import read_camera as read_camera_json
-
-    return read_camera_json(path)
-
-
 def estimates_table(image_ids: Sequence[int], estimates: Sequence[PoseEstimate],
                     min_inliers: Iterable[int] = ()) -> pa.Table:
     """The ``estimates.parquet`` rows: method ``core`` for every image, plus ``core-X`` rows."""
@@ -270,15 +264,15 @@ def locate_files(detections_path: str | Path, priors_path: str | Path, catalogue
     out_path = Path(out_path)
     det_ids, ellipses = read_detections(detections_path)
     priors = read_priors(priors_path)
-    camera = read_camera(camera_path)
+    camera = read_camera(camera_path)  # datagen's camera.json reader
     unknown = np.setdiff1d(np.unique(det_ids), np.fromiter(priors.keys(), dtype=np.int64))
     if unknown.size:
         raise InputError(f"{detections_path}: column 'image_id' value {int(unknown[0])} has no row in {priors_path}")
     order = np.argsort(det_ids, kind="stable")
     det_ids, ellipses = det_ids[order], ellipses[order]
-    bounds = np.searchsorted(det_ids, np.array(sorted(priors)), side="left"), \
-        np.searchsorted(det_ids, np.array(sorted(priors)), side="right")
-    per_image = {i: ellipses[lo:hi] for i, lo, hi in zip(sorted(priors), *bounds)}
+    ids = np.array(sorted(priors), dtype=np.int64)
+    lows, highs = np.searchsorted(det_ids, ids, side="left"), np.searchsorted(det_ids, ids, side="right")
+    per_image = {int(i): ellipses[lo:hi] for i, lo, hi in zip(ids, lows, highs)}
 
     parts = out_path.with_name(out_path.name + ".parts")
     parts.mkdir(parents=True, exist_ok=True)
@@ -296,7 +290,7 @@ def locate_files(detections_path: str | Path, priors_path: str | Path, catalogue
     done: set[int] = set()
     for part in sorted(parts.glob("part-*.parquet")):
         done.update(int(i) for i in pq.read_table(part, columns=["image_id"]).column("image_id").to_pylist())
-    todo = [i for i in sorted(priors) if i not in done]
+    todo = [int(i) for i in ids if i not in done]
     chunks = [[(i, per_image[i], priors[i]) for i in todo[k:k + chunk_size]] for k in range(0, len(todo), chunk_size)]
     next_part = len(list(parts.glob("part-*.parquet")))
 

@@ -195,7 +195,11 @@ def estimate_pose(detections: np.ndarray, craters: CraterSet, prior: PosePrior, 
         result = minimize(objective, x, jac=True, method="L-BFGS-B", bounds=bounds,
                           options={"maxiter": config.max_iterations, "ftol": 1e-12, "gtol": 1e-9, "maxls": 40})
         candidate = np.clip(result.x, -1.0, 1.0)
-        if objective(candidate)[0] <= objective(x)[0]:  # a failed line search must not lose ground
+        def weighted_cost(z: np.ndarray) -> float:
+            d = distances(z)
+            return float(np.sum(weights * d * d)) if np.all(np.isfinite(d)) else np.inf
+
+        if weighted_cost(candidate) <= weighted_cost(x):  # a failed line search must not lose ground
             x = candidate
         f = distances(x)
         if not np.all(np.isfinite(f)):

@@ -6,7 +6,6 @@ import dataclasses
 
 import numpy as np
 
-from stella.geometry import local_enu_frame
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,7 +37,7 @@ class CraterSet:
     @property
     def up(self) -> np.ndarray:
         """(J, 3) local Up (unit radial) at each centre."""
-        return local_enu_frame(self.centres_moon)[..., 2]
+        return self.centres_moon / np.linalg.norm(self.centres_moon, axis=-1, keepdims=True)
 
 
 @dataclasses.dataclass(frozen=True)
