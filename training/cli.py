@@ -1,6 +1,9 @@
-"""``train``: crater detector training."""
+"""``train``: crater detector training (``train cda``), evaluation (``train evaluate``) and export."""
 
 from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional
 
 import typer
 
@@ -15,4 +18,70 @@ def _group() -> None:
     """Training tools."""
 
 
+@app.command("cda")
+def cda_command(
+    dataset: Path = typer.Option(..., "--dataset", "-d", help="A datagen dataset folder (images, annotations.json, "
+                                                              "split.json)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Run folder: last.pt, best.pt, history.json, tb/."),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="Training config (YAML), e.g. "
+                                                                       "configs/train_cda_cpu.yaml."),
+    overrides: Optional[List[str]] = typer.Option(None, "--set", help="Override a config value: --set epochs=2"),
+    resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last.pt."),
+    device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show progress bars."),
+) -> None:
+    """Train the crater Mask R-CNN; the checkpoint of best validation F1 is best.pt."""
+    from stella.errors import InputError
+    from training.config import load_train_config
+    from training.train import train_cda
+
+    if device not in ("cpu", "cuda"):
+        raise InputError(f"--device, value {device!r}: expected cpu or cuda")
+    resolved = load_train_config(config, overrides or ())
+    result = train_cda(dataset, out, resolved, resume=resume, device=device, progress=progress)
+    best = result.best
+    if best:
+        typer.echo(f"trained {result.epochs_run} epochs in {result.wall_s / 60:.1f} min; best epoch "
+                   f"{result.best_epoch + 1}: precision {best['precision']:.3f}, recall {best['recall']:.3f}, "
+                   f"F1 {best['f1']:.3f} at threshold {best['threshold']:.2f} -> {out / 'best.pt'}")
+    else:
+        typer.echo(f"nothing to do: {out / 'last.pt'} has finished all {resolved.epochs} epochs")
+
+
+@app.command("evaluate")
+def evaluate_command(
+    checkpoint: Path = typer.Option(..., "--checkpoint", help="A train cda checkpoint (.pt)."),
+    dataset: Path = typer.Option(..., "--dataset", "-d", help="A dataset folder with images and annotations.json."),
+    split: str = typer.Option("test", "--split", help="train, val, test or all."),
+    out: Path = typer.Option(Path("cda_metrics.json"), "--out", "-o", help="Metrics JSON (a PR plot goes beside it)."),
+    threshold: Optional[float] = typer.Option(None, "--threshold", help="Report at this confidence instead of "
+                                                                         "the best-F1 one."),
+    limit: Optional[int] = typer.Option(None, "--limit", help="Evaluate at most this many images of the split."),
+    device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+) -> None:
+    """The paper's Table 3 for a checkpoint on a dataset split, with F1 by solar angle and crater size."""
+    from training.evaluation import evaluate_checkpoint, format_table3
+
+    report = evaluate_checkpoint(checkpoint, dataset, split=split, out=out, threshold=threshold, limit=limit,
+                                 device=device, progress=progress)
+    typer.echo(format_table3(report))
+    typer.echo(f"wrote {out}")
+
+
+@app.command("export")
+def export_command(
+    checkpoint: Path = typer.Option(..., "--checkpoint", help="A train cda checkpoint (.pt), e.g. RUN/best.pt."),
+    out: Path = typer.Option(..., "--out", "-o", help="Slim checkpoint for inference (half precision)."),
+) -> None:
+    """Keep only what inference needs, in half precision (the shipped checkpoints/ files)."""
+    from training.checkpoint import export_checkpoint
+
+    path = export_checkpoint(checkpoint, out)
+    typer.echo(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
+
+
 main = make_main(app)
+
+if __name__ == "__main__":
+    main()

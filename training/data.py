@@ -1,0 +1,153 @@
+"""Training samples from a dataset folder: images and their COCO RLE crater masks.
+
+The folder is read through :class:`stella.io.dataset.Dataset` (the same reader as every other
+stage); masks are decoded with pycocotools. For CPU training each sample can be a random square
+crop of an image (``DataConfig.crop_px``): a crater is kept when at least
+``min_visible_fraction`` of its mask lies inside the crop, as ``datagen masks`` keeps a crater
+when half its rim lies in the image. Images without craters are valid samples (empty targets).
+Every random draw (sample order, crop, augmentation) comes from a seed derived from the run's
+seed, the epoch and the sample, so a resumed run sees exactly the samples an uninterrupted one
+would.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from pycocotools import mask as mask_utils
+
+from stella.errors import InputError
+from stella.io.dataset import Dataset
+from training.config import AugmentConfig, DataConfig
+from training.transforms import augment, boxes_from_masks, build_augmentation
+
+
+def load_image(path: str | Path) -> np.ndarray:
+    """A greyscale 8- or 16-bit image (PNG or TIFF) as float32 (H, W) in [0, 1]."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: image not found")
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise InputError(f"{path}: not a readable image")
+    if image.ndim == 3:
+        code = cv2.COLOR_BGRA2GRAY if image.shape[2] == 4 else cv2.COLOR_BGR2GRAY
+        image = cv2.cvtColor(image, code)
+    if image.dtype == np.uint8:
+        return image.astype(np.float32) / 255.0
+    if image.dtype == np.uint16:
+        return image.astype(np.float32) / 65535.0
+    if np.issubdtype(image.dtype, np.floating):
+        return np.clip(image.astype(np.float32), 0.0, 1.0)
+    raise InputError(f"{path}: pixel type {image.dtype} is not 8- or 16-bit greyscale")
+
+
+def image_to_tensor(image: np.ndarray) -> torch.Tensor:
+    """(H, W) float image -> (3, H, W) tensor (grey replicated for the ImageNet backbone)."""
+    return torch.from_numpy(np.ascontiguousarray(image)).unsqueeze(0).expand(3, -1, -1).contiguous()
+
+
+def annotations_by_image(dataset: Dataset) -> dict[int, list[dict]]:
+    """COCO annotations of the dataset grouped by image id (each with an RLE ``segmentation``)."""
+    by_image: dict[int, list[dict]] = {}
+    path = dataset.annotations_path
+    for k, ann in enumerate(dataset.annotations["annotations"]):
+        seg = ann.get("segmentation")
+        if not isinstance(seg, dict) or "counts" not in seg or "size" not in seg:
+            raise InputError(f"{path}: annotations[{k}], field 'segmentation': expected an RLE "
+                             "{size, counts} (polygons are not supported)")
+        by_image.setdefault(int(ann["image_id"]), []).append(ann)
+    return by_image
+
+
+def decode_rle(segmentation: dict) -> np.ndarray:
+    """A COCO RLE (compressed string or uncompressed list counts) -> (H, W) uint8 mask."""
+    rle = segmentation
+    if isinstance(rle["counts"], list):
+        rle = mask_utils.frPyObjects(rle, *rle["size"])
+    elif isinstance(rle["counts"], str):
+        rle = {"size": rle["size"], "counts": rle["counts"].encode("ascii")}
+    return mask_utils.decode(rle)
+
+
+def sample_seed(seed: int, epoch: int, index: int) -> int:
+    """A reproducible 63-bit seed for one sample of one epoch."""
+    return int(np.random.SeedSequence([seed, epoch, index]).generate_state(1, np.uint64)[0] >> np.uint64(1))
+
+
+class CraterDataset(torch.utils.data.Dataset):
+    """``(image (3, H, W) float, target)`` samples of one split, in torchvision's detection format.
+
+    ``target`` holds ``boxes`` (N, 4) float32 ``[x0, y0, x1, y1]`` px, ``labels`` (N,) int64
+    (1 = crater), ``masks`` (N, H, W) uint8 and ``image_id``. Call :meth:`set_epoch` before each
+    epoch so that crops and augmentation differ between epochs and repeat across runs.
+    """
+
+    def __init__(self, dataset: Dataset, split: str, data: DataConfig, augment_config: AugmentConfig | None,
+                 seed: int = 0) -> None:
+        self.dataset = dataset
+        self.image_ids = dataset.split_ids(split)
+        if self.image_ids.size == 0:
+            raise InputError(f"{dataset.root / 'split.json'}: field '{split}': the split has no images")
+        self.data = data
+        self.seed = int(seed)
+        self.epoch = 0
+        self.annotations = annotations_by_image(dataset)
+        self.transform = build_augmentation(augment_config) if augment_config is not None else None
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return int(self.image_ids.size) * self.data.samples_per_image
+
+    def __getitem__(self, index: int) -> tuple[torch.Tensor, dict]:
+        image_id = int(self.image_ids[index % self.image_ids.size])
+        seed = sample_seed(self.seed, self.epoch, index)
+        rng = np.random.default_rng(seed)
+        image = load_image(self.dataset.image_path(image_id))
+        height, width = image.shape
+        crop = self.data.crop_px
+        if crop is not None and (crop < height or crop < width):
+            ch, cw = min(crop, height), min(crop, width)
+            y0 = int(rng.integers(0, height - ch + 1))
+            x0 = int(rng.integers(0, width - cw + 1))
+        else:
+            y0, x0, ch, cw = 0, 0, height, width
+        image = image[y0:y0 + ch, x0:x0 + cw]
+        masks = self._crop_masks(image_id, x0, y0, cw, ch)
+        if self.transform is not None:
+            image, masks = augment(self.transform, image, masks, seed)
+        boxes = boxes_from_masks(masks)
+        keep = (boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1])
+        masks, boxes = masks[keep], boxes[keep]
+        target = {"boxes": torch.from_numpy(boxes).reshape(-1, 4),
+                  "labels": torch.ones(boxes.shape[0], dtype=torch.int64),
+                  "masks": torch.from_numpy(masks).reshape(-1, ch, cw),
+                  "image_id": image_id}
+        return image_to_tensor(image), target
+
+    def _crop_masks(self, image_id: int, x0: int, y0: int, width: int, height: int) -> np.ndarray:
+        kept = []
+        for ann in self.annotations.get(image_id, []):
+            bx, by, bw, bh = ann["bbox"]
+            if bx >= x0 + width or by >= y0 + height or bx + bw <= x0 or by + bh <= y0:
+                continue
+            full = decode_rle(ann["segmentation"])
+            total = int(full.sum())
+            part = full[y0:y0 + height, x0:x0 + width]
+            if total == 0 or part.sum() < self.data.min_visible_fraction * total:
+                continue
+            kept.append(np.ascontiguousarray(part))
+        if not kept:
+            return np.zeros((0, height, width), dtype=np.uint8)
+        return np.stack(kept).astype(np.uint8)
+
+
+def collate(batch: list) -> tuple[list, list]:
+    """Detection batches are lists (images may differ in size and crater count)."""
+    images, targets = zip(*batch)
+    return list(images), list(targets)

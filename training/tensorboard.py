@@ -1,0 +1,103 @@
+"""TensorBoard logs of a training run: each Mask R-CNN loss and the learning rate per step;
+validation precision, recall and F1 per epoch; the F1-vs-threshold curve; image panels with
+the ground truth (green) and the predictions above the best threshold (red) drawn."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from stella.ellipse_fit import ellipse_from_mask
+from training.inference import Prediction, local_mask
+
+LOG_EVERY_STEPS = 5
+
+
+def draw_ellipses(canvas: np.ndarray, ellipses: np.ndarray, color: tuple[int, int, int], thickness: int = 1) -> None:
+    """Draw ``[x, y, a, b, theta]`` ellipses (pixel centres at integers) onto an RGB uint8 canvas."""
+    shift = 4  # sub-pixel drawing
+    scale = 1 << shift
+    for x, y, a, b, theta in np.asarray(ellipses, dtype=float).reshape(-1, 5):
+        cv2.ellipse(canvas, (int(round(x * scale)), int(round(y * scale))),
+                    (max(int(round(a * scale)), 1), max(int(round(b * scale)), 1)),
+                    float(np.degrees(theta)), 0.0, 360.0, color, thickness, cv2.LINE_AA, shift)
+
+
+def prediction_ellipses(prediction: Prediction) -> np.ndarray:
+    """Ellipses (N, 5) fitted to the predicted masks (empty masks dropped)."""
+    out = []
+    for prob, box in zip(prediction.mask_probs, prediction.boxes):
+        x0, y0, mask = local_mask(prob, box, prediction.image_size)
+        ellipse = ellipse_from_mask(mask, x0, y0)
+        if ellipse is not None:
+            out.append(ellipse)
+    return np.array(out).reshape(-1, 5)
+
+
+def panel(image: np.ndarray, gt_ellipses: np.ndarray, predicted: np.ndarray) -> np.ndarray:
+    """An RGB uint8 panel of a float image with ground truth (green) and predictions (red)."""
+    grey = (np.clip(image, 0, 1) * 255).astype(np.uint8)
+    canvas = np.ascontiguousarray(np.repeat(grey[:, :, None], 3, axis=2))
+    draw_ellipses(canvas, gt_ellipses, (0, 220, 0))
+    draw_ellipses(canvas, predicted, (255, 40, 40))
+    return canvas
+
+
+class TrainLogger:
+    """A ``SummaryWriter`` with the run's scalars, curves and panels."""
+
+    def __init__(self, log_dir: str | Path) -> None:
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.writer = SummaryWriter(str(log_dir))
+
+    def step(self, iteration: int, losses: dict[str, float], lr: float) -> None:
+        if iteration % LOG_EVERY_STEPS:
+            return
+        for name, value in losses.items():
+            self.writer.add_scalar(f"train/{name}", value, iteration)
+        self.writer.add_scalar("train/lr", lr, iteration)
+
+    def epoch(self, epoch: int, losses: dict[str, float], result, dataset, n_panels: int) -> None:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        best = result.best
+        for name in ("precision", "recall", "f1", "threshold", "detections_per_image", "true_positives_per_image"):
+            self.writer.add_scalar(f"val/{name}", best[name], epoch)
+        for name, value in losses.items():
+            self.writer.add_scalar(f"epoch/{name}", value, epoch)
+        sweep = result.sweep
+        figure, axis = plt.subplots(figsize=(4.5, 3.2))
+        for key in ("precision", "recall", "f1"):
+            axis.plot(sweep["threshold"], sweep[key], label=key)
+        axis.axvline(best["threshold"], color="grey", lw=0.8, ls="--")
+        axis.set_xlabel("confidence threshold")
+        axis.set_ylim(0, 1)
+        axis.legend()
+        axis.set_title(f"epoch {epoch + 1}: F1 {best['f1']:.3f}")
+        figure.tight_layout()
+        self.writer.add_figure("val/f1_vs_threshold", figure, epoch)
+        plt.close(figure)
+        from training.data import load_image
+
+        by_id = {}
+        for ann in dataset.annotations["annotations"]:
+            by_id.setdefault(int(ann["image_id"]), []).append(ann)
+        for k, record in enumerate(result.per_image[:n_panels]):
+            prediction = record.get("prediction")
+            if prediction is None:
+                continue
+            image = load_image(dataset.image_path(record["image_id"]))
+            gt = np.array([[e["x_px"], e["y_px"], e["a_px"], e["b_px"], e["theta_rad"]]
+                           for e in (a.get("ellipse") for a in by_id.get(record["image_id"], [])) if e]).reshape(-1, 5)
+            predicted = prediction_ellipses(prediction.above(best["threshold"]))
+            self.writer.add_image(f"val/panel_{k}", panel(image, gt, predicted), epoch, dataformats="HWC")
+        self.writer.flush()
+
+    def close(self) -> None:
+        self.writer.close()

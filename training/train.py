@@ -1,0 +1,219 @@
+"""``train cda``: the training driver. It only wires data, model, engine and checkpoints.
+
+Per epoch: the training samples in a seeded order (sharded over ranks under ``torchrun``),
+:func:`training.engine.train_one_epoch`, validation F1 swept over confidence thresholds
+(rank 0), TensorBoard logs, ``last.pt`` (every epoch, atomically) and ``best.pt`` (best
+validation F1, its threshold inside). ``resume=True`` continues from ``last.pt`` exactly: the
+sample order, crops, augmentation and the model's own sampling are seeded by (seed, epoch).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from stella.config import to_mapping
+from stella.errors import InputError
+from stella.io import atomic_write_json, build_manifest
+from stella.io.dataset import Dataset
+from training import engine
+from training.checkpoint import load_checkpoint, make_checkpoint, save_checkpoint
+from training.config import TrainConfig
+from training.data import CraterDataset, annotations_by_image, collate, load_image
+from training.model import build_model, count_parameters
+from training.tensorboard import TrainLogger
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """What :func:`train_cda` left in its output folder."""
+
+    out_dir: Path
+    epochs_run: int
+    best_epoch: int
+    best: dict[str, float]
+    wall_s: float
+
+
+def _distributed() -> tuple[int, int]:
+    """(rank, world size) under ``torchrun`` (process group initialised here), else (0, 1)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return 0, 1
+    import torch.distributed as dist
+
+    if not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if torch.cuda.is_available() else "gloo")
+    return dist.get_rank(), dist.get_world_size()
+
+
+def epoch_order(n_samples: int, seed: int, epoch: int, rank: int = 0, world: int = 1) -> list[int]:
+    """The seeded sample order of one epoch, this rank's share (every rank gets as many)."""
+    order = np.random.default_rng([seed, epoch, 7]).permutation(n_samples)
+    per_rank = n_samples // world if world > 1 else n_samples
+    return [int(i) for i in order[rank::world][:per_rank]]
+
+
+def validation_samples(dataset: Dataset, image_ids: np.ndarray):
+    """``(image_id, image, ground-truth RLEs)`` for :func:`training.engine.evaluate`."""
+    by_image = annotations_by_image(dataset)
+    for image_id in image_ids:
+        rles = []
+        for ann in by_image.get(int(image_id), []):
+            seg = dict(ann["segmentation"])
+            if isinstance(seg["counts"], str):
+                seg["counts"] = seg["counts"].encode("ascii")
+            rles.append(seg)
+        yield int(image_id), load_image(dataset.image_path(int(image_id))), rles
+
+
+def pick_validation_ids(dataset: Dataset, split: str, limit: int | None) -> np.ndarray:
+    ids = dataset.split_ids(split)
+    if limit is not None and ids.size > limit:
+        ids = ids[np.linspace(0, ids.size - 1, limit).round().astype(int)]
+    return ids
+
+
+def _check_dataset(dataset: Dataset) -> None:
+    dataset.require("annotations.json")
+    dataset.require("split.json")
+    if not dataset.images_dir.is_dir():
+        raise InputError(f"{dataset.images_dir}: folder not found (render the dataset first: datagen render)")
+
+
+def train_cda(dataset_dir: str | Path, out_dir: str | Path, config: TrainConfig, resume: bool = False,
+              device: str = "cpu", progress: bool = True) -> TrainResult:
+    """Train the crater Mask R-CNN on a dataset folder; checkpoints and logs go to ``out_dir``.
+
+    Parameters
+    ----------
+    dataset_dir : a ``datagen dataset`` folder (images, annotations.json, split.json).
+    out_dir : run folder: ``last.pt``, ``best.pt``, ``history.json``, ``manifest.json``, ``tb/``.
+    config : the resolved :class:`TrainConfig`.
+    resume : continue from ``out_dir/last.pt`` (error if absent).
+    device : ``cpu`` or ``cuda``.
+    """
+    started = time.perf_counter()
+    rank, world = _distributed()
+    dataset = Dataset(dataset_dir)
+    _check_dataset(dataset)
+    out = Path(out_dir)
+    if device == "cuda" and not torch.cuda.is_available():
+        raise InputError("--device cuda: no CUDA device is available here")
+    if world > 1 and device == "cuda":
+        torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
+    torch_device = torch.device(device)
+    if config.threads is not None:
+        torch.set_num_threads(config.threads)
+    torch.manual_seed(config.seed)
+
+    train_set = CraterDataset(dataset, config.data.train_split, config.data, config.augment, seed=config.seed)
+    val_ids = pick_validation_ids(dataset, config.data.val_split, config.data.max_val_images)
+    size = dataset.camera.height_px if config.data.crop_px is None else config.data.crop_px
+    model = build_model(config.model, image_size_px=size).to(torch_device)
+    params = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.SGD(params, lr=config.optim.lr, momentum=config.optim.momentum,
+                                weight_decay=config.optim.weight_decay)
+    iters_per_epoch = len(epoch_order(len(train_set), config.seed, 0, rank, world)) // config.batch_size \
+        + (1 if len(epoch_order(len(train_set), config.seed, 0, rank, world)) % config.batch_size else 0)
+    total_iters = iters_per_epoch * config.epochs
+    milestones = [m * iters_per_epoch for m in config.optim.milestones]
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda it: engine.lr_factor(
+        it, total_iters, config.optim.warmup_iters, config.optim.warmup_factor, config.optim.schedule,
+        milestones, config.optim.gamma))
+    scaler = torch.amp.GradScaler("cuda") if (config.amp and torch_device.type == "cuda") else None
+
+    start_epoch, best_f1, best_epoch, history = 0, -1.0, -1, []
+    best_metrics: dict[str, float] = {}
+    if resume:
+        checkpoint = load_checkpoint(out / "last.pt")
+        if checkpoint.get("config") != to_mapping(config):
+            raise InputError(f"{out / 'last.pt'}: field 'config': the run was started with another config; "
+                             "resume with the same config and --set values (or start a new --out)")
+        model.load_state_dict(checkpoint["model"])
+        optimizer.load_state_dict(checkpoint["optimizer"])
+        scheduler.load_state_dict(checkpoint["scheduler"])
+        if scaler is not None and checkpoint.get("scaler"):
+            scaler.load_state_dict(checkpoint["scaler"])
+        start_epoch = int(checkpoint["epoch"]) + 1
+        history = list(checkpoint.get("history", []))
+        best = max(history, key=lambda h: h["val"]["f1"]) if history else None
+        if best is not None:
+            best_f1, best_epoch, best_metrics = best["val"]["f1"], best["epoch"], best["val"]
+    elif (out / "last.pt").exists():
+        raise InputError(f"{out}: already holds a training run (last.pt); pass --resume to continue it "
+                         "or choose another --out")
+
+    module = model
+    if world > 1:
+        module = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[torch_device.index] if torch_device.type == "cuda" else None)
+    dataset_hash = dataset.manifest_hash()
+    logger = TrainLogger(out / "tb") if rank == 0 else None
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(out / "manifest.json", build_manifest(
+            "train cda", config=to_mapping(config), seeds={"seed": config.seed},
+            inputs={"dataset_manifest": dataset.path("manifest.json"), "annotations": dataset.annotations_path,
+                    "split": dataset.path("split.json")},
+            counts={"train_images": int(train_set.image_ids.size), "val_images": int(val_ids.size),
+                    "samples_per_epoch": len(train_set), "parameters": count_parameters(model)},
+            device=device, world_size=world, dataset=str(dataset.root)))
+
+    for epoch in range(start_epoch, config.epochs):
+        epoch_started = time.perf_counter()
+        train_set.set_epoch(epoch)
+        torch.manual_seed(int(np.random.SeedSequence([config.seed, epoch]).generate_state(1)[0]))
+        loader = torch.utils.data.DataLoader(
+            train_set, batch_size=config.batch_size, sampler=epoch_order(len(train_set), config.seed, epoch, rank, world),
+            collate_fn=collate, num_workers=config.loader_workers, pin_memory=torch_device.type == "cuda")
+        bar = (lambda it: tqdm(it, desc=f"epoch {epoch + 1}/{config.epochs}", unit="step", leave=False)) \
+            if (progress and rank == 0) else None
+        losses = engine.train_one_epoch(module, optimizer, scheduler, loader, torch_device, scaler,
+                                        config.optim.clip_grad_norm,
+                                        on_step=logger.step if logger is not None else None, progress=bar)
+        train_s = time.perf_counter() - epoch_started
+        if rank == 0:
+            result = engine.evaluate(model, validation_samples(dataset, val_ids), config.eval.score_thresholds,
+                                     config.eval.iou_threshold, torch_device, keep_predictions=True)
+            record = {"epoch": epoch, "train": losses, "val": result.best, "train_s": train_s,
+                      "val_s_per_image": result.seconds_per_image}
+            history.append(record)
+            logger.epoch(epoch, losses, result, dataset, config.eval.log_images)
+            is_best = result.best["f1"] > best_f1
+            if is_best:
+                best_f1, best_epoch, best_metrics = result.best["f1"], epoch, result.best
+            checkpoint = make_checkpoint(model, optimizer, scheduler, scaler, epoch, config,
+                                         {"val": result.best, "val_sweep": result.sweep}, result.best["threshold"],
+                                         dataset_hash, history)
+            if is_best:
+                save_checkpoint(out / "best.pt", checkpoint)
+            save_checkpoint(out / "last.pt", checkpoint)
+            atomic_write_json(out / "history.json", history)
+            if progress:
+                tqdm.write(f"epoch {epoch + 1}/{config.epochs}: loss {losses.get('loss', float('nan')):.3f}, "
+                           f"val P {result.best['precision']:.3f} R {result.best['recall']:.3f} "
+                           f"F1 {result.best['f1']:.3f} at {result.best['threshold']:.2f}, "
+                           f"{train_s:.0f} s train, {result.seconds_per_image:.2f} s/val image"
+                           + (" (best)" if is_best else ""))
+        if world > 1:
+            torch.distributed.barrier()
+    if logger is not None:
+        logger.close()
+    if world > 1:
+        torch.distributed.destroy_process_group()
+    return TrainResult(out_dir=out, epochs_run=config.epochs - start_epoch, best_epoch=best_epoch,
+                       best=best_metrics, wall_s=time.perf_counter() - started)
+
+
+def read_history(out_dir: str | Path) -> list[dict[str, Any]]:
+    path = Path(out_dir) / "history.json"
+    return json.loads(path.read_text()) if path.is_file() else []
