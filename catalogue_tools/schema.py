@@ -35,6 +35,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from stella.errors import InputError
+from stella.io.readers import validate_catalogue
 from stella.geometry import MOON_RADIUS_M
 
 REQUIRED_COLUMNS: tuple[str, ...] = ("crater_id", "lat_deg", "lon_deg", "a_m", "b_m", "theta_rad",
@@ -175,58 +176,13 @@ def with_rim_heights(table: pa.Table, rim_height_m: np.ndarray) -> pa.Table:
     return table
 
 
-def _first_bad_row(mask: np.ndarray) -> int:
-    return int(np.flatnonzero(mask)[0])
-
-
 def validate_catalogue_table(table: pa.Table, source: str | Path = "catalogue") -> pa.Table:
-    """Check the required columns, their types and value ranges; raise :class:`InputError` naming the first problem.
+    """Check the required columns, their types and value ranges (:data:`stella.io.schema.CATALOGUE`).
 
-    Returns the table with the required columns cast to their canonical types.
+    Raises :class:`InputError` naming the first problem (file, column, row, value); returns the
+    table with the required columns cast to their canonical types.
     """
-    for name in REQUIRED_COLUMNS:
-        if name not in table.column_names:
-            raise InputError(f"{source}: missing column '{name}'")
-    for name in REQUIRED_COLUMNS:
-        col = table[name]
-        wanted = pa.int64() if name == "crater_id" else pa.float64()
-        if not (pa.types.is_integer(col.type) or pa.types.is_floating(col.type)):
-            raise InputError(f"{source}: column '{name}' has type {col.type}, expected {wanted}")
-        if col.null_count:
-            row = _first_bad_row(col.is_null().to_numpy(zero_copy_only=False))
-            raise InputError(f"{source}: column '{name}', row {row}: missing value")
-        if name == "crater_id" and not pa.types.is_integer(col.type):
-            raise InputError(f"{source}: column 'crater_id' has type {col.type}, expected int64")
-        if col.type != wanted:
-            table = table.set_column(table.column_names.index(name), name, col.cast(wanted))
-    arrays = catalogue_arrays(table)
-    for name in REQUIRED_COLUMNS[1:]:
-        values = table[name].to_numpy()
-        if not np.all(np.isfinite(values)):
-            row = _first_bad_row(~np.isfinite(values))
-            raise InputError(f"{source}: column '{name}', row {row}: value {float(values[row])!r} is not finite")
-    ids = arrays.crater_id
-    if ids.size and np.unique(ids).size != ids.size:
-        _, first = np.unique(ids, return_index=True)
-        dup = np.setdiff1d(np.arange(ids.size), first)[0]
-        raise InputError(f"{source}: column 'crater_id', row {dup}: value {int(ids[dup])} is not unique")
-    checks = (
-        ("lat_deg", ~((arrays.lat_deg >= -90.0) & (arrays.lat_deg <= 90.0)), "latitude outside [-90, 90]"),
-        ("lon_deg", ~((arrays.lon_deg > -180.0) & (arrays.lon_deg <= 180.0)), "longitude outside (-180, 180]"),
-        ("b_m", ~(arrays.b_m > 0.0), "semi-minor axis must be > 0"),
-        ("a_m", ~(arrays.a_m >= arrays.b_m), "semi-major axis smaller than semi-minor axis"),
-        ("theta_rad", ~((arrays.theta_rad >= 0.0) & (arrays.theta_rad < np.pi)), "angle outside [0, pi)"),
-        ("radius_m", ~(np.abs(arrays.radius_m - np.linalg.norm(arrays.centres_moon, axis=1)) < 1.0),
-         "radius_m differs from |(x_m, y_m, z_m)| by more than 1 m"),
-        ("rim_height_m", ~(np.abs(arrays.radius_m - MOON_RADIUS_M - arrays.rim_height_m) < 1.0),
-         "radius_m - 1737400 differs from rim_height_m by more than 1 m"),
-    )
-    for name, bad, problem in checks:
-        if np.any(bad):
-            row = _first_bad_row(bad)
-            value = getattr(arrays, name)[row] if name != "radius_m" else arrays.radius_m[row]
-            raise InputError(f"{source}: column '{name}', row {row}: value {float(value)!r}: {problem}")
-    return table
+    return validate_catalogue(table, source)
 
 
 def load_catalogue(path: str | Path, columns: list[str] | None = None) -> pa.Table:

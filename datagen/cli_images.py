@@ -20,7 +20,7 @@ from stella.io import atomic_write_json, build_manifest
 
 
 def _camera_for(poses_path: Path, camera_path: Optional[Path]):
-    from datagen.random_poses import read_camera
+    from stella.io.readers import read_camera
 
     path = camera_path if camera_path is not None else poses_path.parent / "camera.json"
     if not path.is_file():
@@ -43,7 +43,7 @@ def render_command(
     limit: Optional[int] = typer.Option(None, "--limit", min=0, help="Render only the first N poses."),
 ) -> None:
     """Render every pose (resumable: existing images are kept unless --force)."""
-    from datagen.random_poses import read_poses
+    from stella.io.readers import read_poses
     from datagen.render import RenderConfig, render_poses
 
     render_config = load_config(RenderConfig, config, overrides)
@@ -79,7 +79,7 @@ def masks_command(
 ) -> None:
     """Project the catalogue with the true poses: gt_ellipses.parquet and COCO annotations.json."""
     from datagen.masks import MaskConfig, read_catalogue_view, write_ground_truth
-    from datagen.random_poses import read_camera, read_poses
+    from stella.io.readers import read_camera, read_poses
     from datagen.terrain_sampling import load_terrain
 
     mask_config = load_config(MaskConfig, config, overrides)

@@ -35,7 +35,9 @@ from stella.geometry import Camera
 from stella.io import atomic_write_bytes, atomic_write_json, atomic_write_table, build_manifest
 
 from datagen.masks import MaskConfig, read_catalogue_view, write_ground_truth
-from datagen.random_poses import RandomPoseConfig, poses_from_table, read_camera, read_poses, sample_random_poses
+from stella.io.readers import poses_from_table, read_camera, read_poses
+
+from datagen.random_poses import RandomPoseConfig, sample_random_poses
 from datagen.render import RenderConfig, render_poses
 from datagen.terrain_sampling import SyntheticWorldConfig, load_terrain, synthetic_catalogue_path
 

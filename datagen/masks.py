@@ -50,8 +50,8 @@ from stella.geometry import (
     rim_points_moon,
 )
 from stella.io import atomic_write_json, atomic_write_table
+from stella.io.readers import PoseSet
 
-from datagen.random_poses import PoseSet
 from datagen.terrain_sampling import line_of_sight_clear
 
 GT_COLUMNS = ("image_id", "crater_id", "x_px", "y_px", "a_px", "b_px", "theta_rad")

@@ -34,120 +34,13 @@ from stella.geometry import (
     nominal_attitude,
     quaternion_to_matrix,
 )
-from stella.io import read_json, read_table
+from stella.io.readers import PoseSet, poses_from_table, read_camera, read_poses  # noqa: F401 (the readers live in the contract layer)
 
 POSE_COLUMNS = ("image_id", "epoch_utc", "et_s", "x_m", "y_m", "z_m", "qw", "qx", "qy", "qz",
                 "sun_x", "sun_y", "sun_z", "solar_angle_deg", "off_nadir_deg", "altitude_m")
-#: Columns a renderer or ``datagen masks`` needs; the rest are informative.
-REQUIRED_POSE_COLUMNS = ("image_id", "x_m", "y_m", "z_m", "qw", "qx", "qy", "qz")
-SUN_COLUMNS = ("sun_x", "sun_y", "sun_z")
 
 #: Nominal epoch of random poses (pose k is stamped k seconds later).
 RANDOM_BASE_EPOCH_UTC = "2025-01-01T00:00:00"
-
-
-@dataclass(frozen=True)
-class PoseSet:
-    """N camera poses (CONVENTIONS.md "Camera and pose"), numpy arrays in SI units.
-
-    Attributes
-    ----------
-    image_id : (N,) int64.
-    position_moon : (N, 3) camera centres, m, ``MOON_FIXED``.
-    R_moon_from_cam : (N, 3, 3) attitudes.
-    sun_moon : (N, 3) unit Sun directions in ``MOON_FIXED`` (NaN when the table has none).
-    table : the table the poses came from (all columns, for copying into a dataset).
-    """
-
-    image_id: np.ndarray
-    position_moon: np.ndarray
-    R_moon_from_cam: np.ndarray
-    sun_moon: np.ndarray
-    table: pa.Table
-
-    def __len__(self) -> int:
-        return int(self.image_id.shape[0])
-
-    def index_of(self, image_id: int) -> int:
-        """Row of ``image_id``; :class:`InputError` when absent."""
-        hits = np.flatnonzero(self.image_id == int(image_id))
-        if hits.size == 0:
-            raise InputError(f"poses: no pose with image_id {int(image_id)}")
-        return int(hits[0])
-
-    def take(self, rows: np.ndarray) -> "PoseSet":
-        """The poses at ``rows`` (a subset, in that order)."""
-        rows = np.asarray(rows, dtype=np.int64)
-        return PoseSet(self.image_id[rows], self.position_moon[rows], self.R_moon_from_cam[rows],
-                       self.sun_moon[rows], self.table.take(pa.array(rows)))
-
-
-def poses_from_table(table: pa.Table, source: str | Path = "poses") -> PoseSet:
-    """Validate a pose table and convert it to a :class:`PoseSet` (errors name file, column, row, value)."""
-    for name in REQUIRED_POSE_COLUMNS:
-        if name not in table.column_names:
-            raise InputError(f"{source}: missing column '{name}'")
-
-    def column(name: str, allow_nan: bool = False) -> np.ndarray:
-        if not (pa.types.is_floating(table[name].type) or pa.types.is_integer(table[name].type)):
-            raise InputError(f"{source}: column '{name}' has type {table[name].type}, expected float64")
-        try:
-            values = np.asarray(table[name].to_numpy(zero_copy_only=False), dtype=float)
-        except (TypeError, ValueError, pa.ArrowInvalid):
-            raise InputError(f"{source}: column '{name}' has type {table[name].type}, expected float64") from None
-        bad = ~np.isfinite(values) & ~(allow_nan & np.isnan(values))
-        if bad.any():
-            row = int(np.flatnonzero(bad)[0])
-            raise InputError(f"{source}: column '{name}', row {row}: value {float(values[row])!r} "
-                             "is not a finite number")
-        return values
-
-    image_id = np.asarray(table["image_id"].to_numpy(zero_copy_only=False))
-    if not np.issubdtype(image_id.dtype, np.integer):
-        raise InputError(f"{source}: column 'image_id' has type {table['image_id'].type}, expected int64")
-    image_id = image_id.astype(np.int64)
-    if np.unique(image_id).size != image_id.size:
-        dup = int(image_id[np.flatnonzero(np.diff(np.sort(image_id)) == 0)[0]])
-        raise InputError(f"{source}: column 'image_id': value {dup} appears more than once")
-    if (image_id < 0).any():
-        row = int(np.flatnonzero(image_id < 0)[0])
-        raise InputError(f"{source}: column 'image_id', row {row}: value {int(image_id[row])} is negative")
-    position = np.column_stack([column("x_m"), column("y_m"), column("z_m")]) if len(table) else np.zeros((0, 3))
-    inside = np.linalg.norm(position, axis=1) <= MOON_RADIUS_M
-    if inside.any():
-        row = int(np.flatnonzero(inside)[0])
-        raise InputError(f"{source}: columns 'x_m..z_m', row {row}: camera at radius "
-                         f"{float(np.linalg.norm(position[row])):.1f} m is not above the Moon's "
-                         f"{MOON_RADIUS_M:.0f} m sphere (positions are MOON_FIXED metres)")
-    q = np.column_stack([column(c) for c in ("qw", "qx", "qy", "qz")]) if len(table) else np.zeros((0, 4))
-    norm = np.linalg.norm(q, axis=1)
-    bad = np.abs(norm - 1.0) > 1e-6
-    if bad.any():
-        row = int(np.flatnonzero(bad)[0])
-        raise InputError(f"{source}: columns 'qw..qz', row {row}: quaternion norm {norm[row]:.9f} is not 1")
-    R = quaternion_to_matrix(q / norm[:, None]).reshape(-1, 3, 3)
-    if all(name in table.column_names for name in SUN_COLUMNS):
-        # NaN marks an unknown Sun (poses for ground truth only); rendering such a pose fails.
-        sun = np.column_stack([column(c, allow_nan=True) for c in SUN_COLUMNS]) if len(table) else np.zeros((0, 3))
-        sun_norm = np.linalg.norm(sun, axis=1)
-        bad = (np.abs(sun_norm - 1.0) > 1e-3) & ~np.isnan(sun_norm)
-        if bad.any():
-            row = int(np.flatnonzero(bad)[0])
-            raise InputError(f"{source}: columns 'sun_x..sun_z', row {row}: not a unit vector (norm {sun_norm[row]:.6f})")
-        sun = sun / sun_norm[:, None]
-    else:
-        sun = np.full((len(table), 3), np.nan)
-    return PoseSet(image_id, position, R, sun, table)
-
-
-def read_poses(path: str | Path) -> PoseSet:
-    """Read and validate a ``poses.parquet``."""
-    return poses_from_table(read_table(path), source=path)
-
-
-def read_camera(path: str | Path) -> Camera:
-    """Read a ``camera.json`` (intrinsics; CONVENTIONS.md)."""
-    return Camera.from_dict(read_json(path), source=str(path))
 
 
 # ----------------------------------------------------------------------------------------------

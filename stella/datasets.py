@@ -7,52 +7,37 @@ from pathlib import Path
 
 import numpy as np
 
-from stella.errors import InputError
 from stella.geometry import Camera, matrix_to_quaternion
-from stella.io import atomic_write_json, atomic_write_table, build_manifest, read_table
+from stella.io import atomic_write_json, atomic_write_table, build_manifest
+from stella.io.dataset import Dataset
+from stella.io.readers import read_poses as read_pose_set
 from stella.simulate import DetectionNoise, draw_prior, simulate_detections
-
-GT_COLUMNS = ("image_id", "crater_id", "x_px", "y_px", "a_px", "b_px", "theta_rad")
-
 
 def _dataset_file(dataset: str | Path, name: str) -> Path:
     dataset = Path(dataset)
     if dataset.is_file() and dataset.name == name:
         return dataset
-    if dataset.is_file():
-        return dataset.parent / name
-    if not dataset.is_dir():
-        raise InputError(f"{dataset}: dataset folder not found")
-    return dataset / name
+    return Dataset(dataset).path(name)
 
 
 def read_poses(dataset: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """True poses of a dataset -> (image_id (N,), positions (N, 3), R_moon_from_cam (N, 3, 3)).
+    """True poses of a dataset -> (image_id (N,), positions (N, 3) m ``MOON_FIXED``, R_moon_from_cam (N, 3, 3)).
 
-    Validation is ``datagen``'s pose reader (the writer's own check of the file).
+    ``dataset`` is the folder, or a poses table itself (any file name).
     """
-    from datagen.random_poses import read_poses as read_pose_set
-
-    poses = read_pose_set(_dataset_file(dataset, "poses.parquet"))
+    path = Path(dataset)
+    poses = read_pose_set(path) if path.is_file() and path.suffix == ".parquet" else Dataset(path).poses
     return poses.image_id, poses.position_moon, poses.R_moon_from_cam
 
 
 def read_dataset_camera(dataset: str | Path) -> Camera:
     """``camera.json`` of a dataset folder."""
-    from datagen.random_poses import read_camera
-
-    return read_camera(_dataset_file(dataset, "camera.json"))
+    return Dataset(dataset).camera
 
 
 def read_gt_ellipses(dataset: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Ground-truth ellipses -> (image_id (M,), crater_id (M,), ellipses (M, 5))."""
-    path = _dataset_file(dataset, "gt_ellipses.parquet")
-    table = read_table(path, GT_COLUMNS)
-    image_id = np.asarray(table.column("image_id").to_numpy(zero_copy_only=False)).astype(np.int64)
-    crater_id = np.asarray(table.column("crater_id").to_numpy(zero_copy_only=False)).astype(np.int64)
-    ellipses = np.column_stack([np.asarray(table.column(c).to_numpy(zero_copy_only=False), dtype=float)
-                                for c in GT_COLUMNS[2:]])
-    return image_id, crater_id, ellipses
+    """Ground-truth ellipses -> (image_id (M,), crater_id (M,), ellipses (M, 5) px, rad); ids checked against the poses."""
+    return Dataset(dataset).gt_ellipses()
 
 
 def simulate_dataset_detections(dataset: str | Path, out: str | Path, noise: DetectionNoise, seed: int) -> int:
@@ -61,9 +46,10 @@ def simulate_dataset_detections(dataset: str | Path, out: str | Path, noise: Det
     Writes ``<out stem>.truth.parquet`` beside it, mapping each detection row to the crater it
     came from (-1 for spurious), for evaluating identification. Returns the detection count.
     """
-    image_ids, _, _ = read_poses(dataset)
-    camera = read_dataset_camera(dataset)
-    gt_image, gt_crater, gt = read_gt_ellipses(dataset)
+    folder = Dataset(dataset)
+    image_ids = folder.poses.image_id
+    camera = folder.camera
+    gt_image, gt_crater, gt = folder.gt_ellipses()
     rng = np.random.default_rng(seed)
     order = np.argsort(gt_image, kind="stable")
     gt_image, gt_crater, gt = gt_image[order], gt_crater[order], gt[order]
@@ -86,7 +72,7 @@ def simulate_dataset_detections(dataset: str | Path, out: str | Path, noise: Det
                         if truth else np.zeros(0, dtype=np.int64)})
     atomic_write_json(out.with_name(out.stem + ".manifest.json"),
                       build_manifest("stella simulate-detections", config=noise.__dict__, seeds={"seed": seed},
-                                     inputs={"gt_ellipses": _dataset_file(dataset, "gt_ellipses.parquet")},
+                                     inputs={"gt_ellipses": folder.path("gt_ellipses.parquet")},
                                      counts={"images": int(image_ids.size), "detections": int(table["x_px"].size)}))
     return int(table["x_px"].size)
 

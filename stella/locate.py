@@ -26,14 +26,13 @@ from tqdm import tqdm
 
 from stella.errors import InputError
 from stella.geometry import Camera, matrix_to_quaternion, quaternion_to_matrix
-from datagen.random_poses import read_camera
 from stella.identify import IdentifyConfig, effective_epsilon, identify_craters, match_at_position
-from stella.io import atomic_write_json, atomic_write_table, build_manifest, read_json, read_table, sha256_file
+from stella.io import atomic_write_json, atomic_write_table, build_manifest, read_json, sha256_file
+from stella.io.readers import read_camera, read_detections, read_priors  # noqa: F401 (re-exported)
+from stella.io.schema import check_known_ids
 from stella.pose import PoseConfig, estimate_pose
 from stella.types import CraterSet, PoseEstimate, PosePrior, failed_estimate
 
-DETECTION_COLUMNS = ("image_id", "x_px", "y_px", "a_px", "b_px", "theta_rad")
-PRIOR_COLUMNS = ("image_id", "x_m", "y_m", "z_m", "qw", "qx", "qy", "qz", "sigma_pos_m", "sigma_att_deg")
 STATUSES = ("ok", "no-detections", "no-candidates", "cid-failed", "pnc-failed")
 
 
@@ -110,82 +109,6 @@ def locate_image(detections: np.ndarray, prior: PosePrior, index, camera: Camera
 
 
 # ----------------------------------------------------------------------------- files
-def _image_ids(table: pa.Table, path: Path) -> np.ndarray:
-    column = table.column("image_id")
-    if not pa.types.is_integer(column.type):
-        raise InputError(f"{path}: column 'image_id' has type {column.type}, expected int64")
-    if column.null_count:
-        row = int(np.flatnonzero(np.asarray(column.is_null().to_numpy(zero_copy_only=False)))[0])
-        raise InputError(f"{path}: column 'image_id', row {row}: value is missing")
-    return np.asarray(column.to_numpy(zero_copy_only=False)).astype(np.int64)
-
-
-def _finite_column(table: pa.Table, name: str, path: Path) -> np.ndarray:
-    column = table.column(name)
-    if not (pa.types.is_floating(column.type) or pa.types.is_integer(column.type)):
-        raise InputError(f"{path}: column '{name}' has type {column.type}, expected float64")
-    values = np.asarray(column.to_numpy(zero_copy_only=False), dtype=float)
-    bad = ~np.isfinite(values)
-    if bad.any():
-        row = int(np.flatnonzero(bad)[0])
-        raise InputError(f"{path}: column '{name}', row {row}: value {float(values[row])!r} is not finite")
-    return values
-
-
-def read_detections(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """Read and validate ``detections.parquet`` -> (image_id (N,), ellipses (N, 5)).
-
-    A NaN, a non-positive axis or ``b > a`` is reported with its row.
-    """
-    path = Path(path)
-    table = read_table(path, DETECTION_COLUMNS)
-    image_id = _image_ids(table, path)
-    ellipses = np.column_stack([_finite_column(table, name, path) for name in DETECTION_COLUMNS[1:]])
-    for k, name in ((2, "a_px"), (3, "b_px")):
-        bad = ellipses[:, k] <= 0
-        if bad.any():
-            row = int(np.flatnonzero(bad)[0])
-            raise InputError(f"{path}: column '{name}', row {row}: value {float(ellipses[row, k])!r} must be positive")
-    bad = ellipses[:, 3] > ellipses[:, 2] * (1 + 1e-9)
-    if bad.any():
-        row = int(np.flatnonzero(bad)[0])
-        raise InputError(f"{path}: column 'b_px', row {row}: value {float(ellipses[row, 3])!r} exceeds a_px "
-                         f"{float(ellipses[row, 2])!r} (CONVENTIONS.md: a_px >= b_px)")
-    bad = (ellipses[:, 4] < 0) | (ellipses[:, 4] >= np.pi)
-    if bad.any():
-        row = int(np.flatnonzero(bad)[0])
-        raise InputError(f"{path}: column 'theta_rad', row {row}: value {float(ellipses[row, 4])!r} is outside "
-                         "[0, pi) (CONVENTIONS.md)")
-    return image_id, ellipses
-
-
-def read_priors(path: str | Path) -> dict[int, PosePrior]:
-    """Read and validate ``priors.parquet`` -> {image_id: PosePrior}."""
-    path = Path(path)
-    table = read_table(path, PRIOR_COLUMNS)
-    image_id = _image_ids(table, path)
-    values = {name: _finite_column(table, name, path) for name in PRIOR_COLUMNS[1:]}
-    for name in ("sigma_pos_m", "sigma_att_deg"):
-        bad = values[name] < 0
-        if bad.any():
-            row = int(np.flatnonzero(bad)[0])
-            raise InputError(f"{path}: column '{name}', row {row}: value {float(values[name][row])!r} must be >= 0")
-    q = np.column_stack([values[k] for k in ("qw", "qx", "qy", "qz")])
-    norm = np.linalg.norm(q, axis=1)
-    bad = np.abs(norm - 1.0) > 1e-6
-    if bad.any():
-        row = int(np.flatnonzero(bad)[0])
-        raise InputError(f"{path}: columns 'qw..qz', row {row}: quaternion norm {float(norm[row])!r} is not 1")
-    _, first = np.unique(image_id, return_index=True)
-    if first.size != image_id.size:
-        dup = np.setdiff1d(np.arange(image_id.size), first)[0]
-        raise InputError(f"{path}: column 'image_id', row {dup}: value {image_id[dup]} appears twice")
-    R = quaternion_to_matrix(q)
-    position = np.column_stack([values["x_m"], values["y_m"], values["z_m"]])
-    return {int(i): PosePrior(position[k], R[k], float(values["sigma_pos_m"][k]), float(values["sigma_att_deg"][k]))
-            for k, i in enumerate(image_id)}
-
-
 def estimates_table(image_ids: Sequence[int], estimates: Sequence[PoseEstimate],
                     min_inliers: Iterable[int] = ()) -> pa.Table:
     """The ``estimates.parquet`` rows: method ``core`` for every image, plus ``core-X`` rows."""
@@ -264,10 +187,9 @@ def locate_files(detections_path: str | Path, priors_path: str | Path, catalogue
     out_path = Path(out_path)
     det_ids, ellipses = read_detections(detections_path)
     priors = read_priors(priors_path)
-    camera = read_camera(camera_path)  # datagen's camera.json reader
-    unknown = np.setdiff1d(np.unique(det_ids), np.fromiter(priors.keys(), dtype=np.int64))
-    if unknown.size:
-        raise InputError(f"{detections_path}: column 'image_id' value {int(unknown[0])} has no row in {priors_path}")
+    camera = read_camera(camera_path)
+    check_known_ids(detections_path, "image_id", det_ids, np.fromiter(priors.keys(), dtype=np.int64), priors_path,
+                    what="prior")
     order = np.argsort(det_ids, kind="stable")
     det_ids, ellipses = det_ids[order], ellipses[order]
     ids = np.array(sorted(priors), dtype=np.int64)

@@ -13,11 +13,9 @@ from pathlib import Path
 import numpy as np
 
 from stella.datasets import read_poses
-from stella.errors import InputError
 from stella.geometry import angular_error_rad, position_error_m, quaternion_to_matrix, surface_error_m
-from stella.io import atomic_write_json, build_manifest, read_table
-
-ESTIMATE_COLUMNS = ("image_id", "method", "status", "x_m", "y_m", "z_m", "qw", "qx", "qy", "qz")
+from stella.io import atomic_write_json, build_manifest
+from stella.io.readers import read_estimates
 
 
 def _stats(values: np.ndarray) -> dict:
@@ -31,21 +29,17 @@ def _stats(values: np.ndarray) -> dict:
 
 def score_estimates(estimates_path: str | Path, poses_path: str | Path) -> dict:
     """Metrics per method of an estimates table against the true poses of a dataset."""
-    table = read_table(estimates_path, ESTIMATE_COLUMNS)
-    data = table.to_pydict()
     true_ids, true_pos, true_R = read_poses(poses_path)
+    data = read_estimates(estimates_path, known_image_ids=true_ids, poses_source=poses_path)
     lookup = {int(i): k for k, i in enumerate(true_ids)}
     out: dict = {}
-    methods = sorted(set(data["method"]))
-    image_id = np.asarray(data["image_id"], dtype=np.int64)
-    missing = [i for i in np.unique(image_id) if int(i) not in lookup]
-    if missing:
-        raise InputError(f"{estimates_path}: column 'image_id' value {int(missing[0])} has no true pose in {poses_path}")
-    method = np.asarray(data["method"])
-    status = np.asarray(data["status"])
-    position = np.column_stack([np.asarray(data[k], dtype=float) for k in ("x_m", "y_m", "z_m")])
-    quat = np.column_stack([np.asarray(data[k], dtype=float) for k in ("qw", "qx", "qy", "qz")])
-    runtime = np.asarray(data["runtime_s"], dtype=float) if "runtime_s" in data else np.full(len(method), np.nan)
+    methods = sorted(set(data["method"].tolist()))
+    image_id = data["image_id"]
+    method = data["method"].astype(str)
+    status = data["status"].astype(str)
+    position = np.column_stack([data[k] for k in ("x_m", "y_m", "z_m")]).reshape(-1, 3)
+    quat = np.column_stack([data[k] for k in ("qw", "qx", "qy", "qz")]).reshape(-1, 4)
+    runtime = data["runtime_s"] if "runtime_s" in data else np.full(method.size, np.nan)
     for name in methods:
         sel = np.flatnonzero(method == name)
         ok = sel[(status[sel] == "ok") & np.all(np.isfinite(position[sel]), axis=1)]

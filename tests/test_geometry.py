@@ -83,10 +83,11 @@ def test_camera_from_fov_matches_authors_calibration():
     assert cam.cx_px == 511.5 and cam.cy_px == 511.5
 
 
-def test_camera_from_dict_names_bad_field():
-    with pytest.raises(InputError, match="fy_px"):
+def test_camera_from_dict_names_bad_field_with_a_value_error():
+    # The pure core raises ValueError; stella.io.readers.read_camera turns it into the one-line InputError.
+    with pytest.raises(ValueError, match="fy_px"):
         Camera.from_dict({"fx_px": 800, "cx_px": 1, "cy_px": 1, "width_px": 4, "height_px": 4})
-    with pytest.raises(InputError, match="width_px"):
+    with pytest.raises(ValueError, match="width_px"):
         Camera.from_dict({"fx_px": 800, "fy_px": 800, "cx_px": 1, "cy_px": 1, "width_px": -4, "height_px": 4})
 
 

@@ -87,7 +87,7 @@ def test_od_command_writes_od_and_gated_rows(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("case, expected", [
-    (dict(nan_row=4), "field 'y_m'"),
+    (dict(nan_row=4), "column 'y_m', row 4: value nan"),
     (dict(swap_epochs=True), "row 11 is not after row 10"),
     (dict(n_ok=4, n_outliers=0), "4 valid fixes"),
 ])

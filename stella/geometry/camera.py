@@ -13,8 +13,6 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from stella.errors import InputError
-
 _FIELDS = ("fx_px", "fy_px", "cx_px", "cy_px", "width_px", "height_px")
 
 
@@ -73,22 +71,18 @@ class Camera:
         return {name: getattr(self, name) for name in _FIELDS}
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any], source: str = "camera.json") -> "Camera":
-        """Build from a ``camera.json`` mapping; a missing or bad field raises :class:`InputError`."""
+    def from_dict(cls, data: Mapping[str, Any]) -> "Camera":
+        """Build from a ``camera.json`` mapping; a missing or bad field raises ``ValueError``.
+
+        Files are read by :func:`stella.io.readers.read_camera`, which checks the fields and
+        turns a bad value into the one-line input error.
+        """
         if not isinstance(data, Mapping):
-            raise InputError(f"{source}: expected a JSON object with {', '.join(_FIELDS)}")
-        values = {}
-        for name in _FIELDS:
-            if name not in data:
-                raise InputError(f"{source}: missing field '{name}'")
-            value = data[name]
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise InputError(f"{source}: field '{name}' value {value!r} is not a finite number")
-            values[name] = value
-        try:
-            return cls(**values)
-        except ValueError as exc:
-            raise InputError(f"{source}: {exc}") from None
+            raise ValueError(f"expected a mapping with {', '.join(_FIELDS)}")
+        missing = [name for name in _FIELDS if name not in data]
+        if missing:
+            raise ValueError(f"missing field '{missing[0]}'")
+        return cls(**{name: data[name] for name in _FIELDS})
 
 
 def world_to_camera(points_moon: np.ndarray, position_moon: np.ndarray, R_moon_from_cam: np.ndarray) -> np.ndarray:

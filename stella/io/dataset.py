@@ -112,10 +112,14 @@ class Dataset:
         return np.sort(np.asarray(self.split[split], dtype=np.int64))
 
     def gt_ellipses(self):
-        """Ground truth: (image_id (M,), crater_id (M,), ellipses (M, 5) ``[x, y, a, b, theta]``)."""
+        """Ground truth: (image_id (M,), crater_id (M,), ellipses (M, 5) ``[x, y, a, b, theta]`` px, rad).
+
+        Every image id must have a pose in ``poses.parquet``.
+        """
         from stella.io.readers import read_gt_ellipses
 
-        return read_gt_ellipses(self.require("gt_ellipses.parquet"))
+        path = self.require("gt_ellipses.parquet")
+        return read_gt_ellipses(path, known_image_ids=self.poses.image_id, poses_source=self.path("poses.parquet"))
 
     @functools.cached_property
     def annotations(self) -> dict[str, Any]:

@@ -20,10 +20,11 @@ import pyarrow as pa
 from stella.errors import InputError, describe_input
 from stella.geometry.kepler import state_to_elements
 from stella.io import read_table
+from stella.io.readers import read_estimates
+from stella.io.schema import ESTIMATES
 from stella.od.api import ODConfig, OrbitDetermination
 
-ESTIMATE_COLUMNS = ("image_id", "method", "status", "x_m", "y_m", "z_m", "qw", "qx", "qy", "qz",
-                    "n_matches", "n_inliers", "runtime_s")
+ESTIMATE_COLUMNS = ESTIMATES.names
 OD_METHOD = "od"
 GATED_METHOD = "core-od-gated"
 GATED_REJECTED = "od-rejected"
@@ -89,16 +90,16 @@ def read_od_inputs(estimates_path: str | Path, epochs_path: str | Path, method: 
         k = int(order[dup[0] + 1])
         raise InputError(describe_input(epochs_path, "image_id", int(image_id[k]), f"row {k} repeats an image_id"))
 
-    table = read_table(estimates_path, required=ESTIMATE_COLUMNS)
-    methods = _column(table, "method", estimates_path, "str")
+    columns = read_estimates(estimates_path)
+    for name in ESTIMATE_COLUMNS:  # the OD copies every estimates column into od.parquet
+        if name not in columns:
+            raise InputError(f"{estimates_path}: missing column '{name}'")
+    methods = columns["method"]
     mine = np.flatnonzero(methods == method)
     if mine.size == 0:
         present = ", ".join(sorted({str(m) for m in methods})) or "none"
         raise InputError(describe_input(estimates_path, "method", method, f"no rows with this method (present: {present})"))
-    rows: dict[str, np.ndarray] = {}
-    for name in ESTIMATE_COLUMNS:
-        kind = "int" if name in ("image_id",) else "str" if name in ("method", "status") else "float"
-        rows[name] = _column(table, name, estimates_path, kind)[mine]
+    rows: dict[str, np.ndarray] = {name: columns[name][mine] for name in ESTIMATE_COLUMNS}
     ids = rows["image_id"]
     pos = np.searchsorted(image_id[order], ids)
     pos = np.clip(pos, 0, image_id.size - 1)
