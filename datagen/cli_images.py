@@ -39,7 +39,11 @@ def render_command(
     dem: Optional[Path] = typer.Option(None, "--dem", help="Base DEM instead of the catalogue's own."),
     force: bool = typer.Option(False, "--force", help="Redraw images that already exist."),
     workers: int = typer.Option(1, "--workers", min=1, help="Worker processes on this machine."),
-    ray: bool = typer.Option(False, "--ray", help="Distribute over a Ray cluster (pip install '.\\[cluster]')."),
+    ray: bool = typer.Option(False, "--ray", help="Same as --executor ray."),
+    executor: str = typer.Option("process", "--executor", help="process (a local process pool) or ray "
+                                 "(pip install '.\\[cluster]')."),
+    ray_address: Optional[str] = typer.Option(None, "--ray-address", help="Ray cluster to join "
+                                              "(default $RAY_ADDRESS, else a local Ray)."),
     limit: Optional[int] = typer.Option(None, "--limit", min=0, help="Render only the first N poses."),
 ) -> None:
     """Render every pose (resumable: existing images are kept unless --force)."""
@@ -54,7 +58,8 @@ def render_command(
     if catalogue is not None and not catalogue.is_file():
         raise InputError(f"{catalogue}: catalogue file not found")
     result = render_poses(pose_set, cam, str(catalogue) if catalogue else None, str(out), render_config,
-                          force=force, workers=workers, use_ray=ray, dem=str(dem) if dem else None)
+                          force=force, workers=workers, executor="ray" if ray else executor, ray_address=ray_address,
+                          dem=str(dem) if dem else None)
     out.mkdir(parents=True, exist_ok=True)
     inputs = {"poses": poses, "camera": cam_path}
     if catalogue is not None:
@@ -111,7 +116,10 @@ def dataset_command(
     limit: Optional[int] = typer.Option(None, "--limit", min=0, help="Use only the first N poses."),
     workers: int = typer.Option(1, "--workers", min=1, help="Render worker processes."),
     force: bool = typer.Option(False, "--force", help="Redraw images that already exist."),
-    ray: bool = typer.Option(False, "--ray", help="Render on a Ray cluster."),
+    ray: bool = typer.Option(False, "--ray", help="Same as --executor ray."),
+    executor: str = typer.Option("process", "--executor", help="process (a local process pool) or ray."),
+    ray_address: Optional[str] = typer.Option(None, "--ray-address", help="Ray cluster to join "
+                                              "(default $RAY_ADDRESS, else a local Ray)."),
 ) -> None:
     """Poses, catalogue, images, ground truth and split.json: the dataset folder of CONVENTIONS.md."""
     import dataclasses
@@ -122,7 +130,8 @@ def dataset_command(
     if limit is not None:
         dataset_config = dataclasses.replace(dataset_config, limit=limit)
     started = time.perf_counter()
-    manifest = build_dataset(dataset_config, out, workers=workers, force=force, use_ray=ray, config_path=config)
+    manifest = build_dataset(dataset_config, out, workers=workers, force=force, config_path=config,
+                             executor="ray" if ray else executor, ray_address=ray_address)
     counts = manifest["counts"]
     typer.echo(f"dataset {out}: {counts['images']} images ({counts['rendered']} rendered, "
                f"{manifest['render_seconds_per_image']:.2f} s/image), {counts['annotations']} craters, "

@@ -193,8 +193,25 @@ def _orbit_poses(config: DatasetConfig, out: Path, progress: bool) -> tuple[pa.T
 
 
 def build_dataset(config: DatasetConfig, out_dir: str | Path, workers: int = 1, force: bool = False,
-                  use_ray: bool = False, progress: bool = True, config_path: str | Path | None = None) -> dict[str, Any]:
-    """Write the dataset folder of ``config`` to ``out_dir``; returns the manifest."""
+                  use_ray: bool = False, progress: bool = True, config_path: str | Path | None = None,
+                  executor: str = "process", ray_address: str | None = None) -> dict[str, Any]:
+    """Write the dataset folder of ``config`` to ``out_dir`` (CONVENTIONS.md) and its ``manifest.json``.
+
+    Parameters
+    ----------
+    config : the resolved dataset config.
+    out_dir : the dataset folder.
+    workers, executor, ray_address : :func:`stella.io.runner.run_items` for rendering and masks
+        (``use_ray`` is ``executor="ray"``).
+    force : redraw images that already exist.
+    config_path : the YAML file, hashed into the manifest.
+
+    Returns
+    -------
+    dict : the manifest written to ``out_dir/manifest.json``.
+    """
+    if use_ray:
+        executor = "ray"
     started = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -242,14 +259,18 @@ def build_dataset(config: DatasetConfig, out_dir: str | Path, workers: int = 1, 
 
     # Images.
     render_result = render_poses(poses, camera, str(catalogue_used), str(out), config.render, force=force,
-                                 workers=workers, use_ray=use_ray, dem=config.catalogue.dem, progress=progress)
+                                 workers=workers, executor=executor, ray_address=ray_address, dem=config.catalogue.dem,
+                                 progress=progress)
     timings["render_s"] = render_result.wall_s
 
     # Ground truth (the images just written are checked like external ones).
     t0 = time.perf_counter()
-    terrain = load_terrain(str(catalogue_used), dem=config.catalogue.dem) if config.masks.check_terrain_occlusion else None
+    in_process = workers == 1 and executor == "process"
+    terrain = (load_terrain(str(catalogue_used), dem=config.catalogue.dem)
+               if config.masks.check_terrain_occlusion and in_process else None)
     masks = write_ground_truth(out, poses, camera, catalogue, config.masks, terrain=terrain,
-                               images_dir=out / "images", progress=progress)
+                               images_dir=out / "images", progress=progress, workers=workers, executor=executor,
+                               ray_address=ray_address, catalogue_path=catalogue_used, dem=config.catalogue.dem)
     timings["masks_s"] = time.perf_counter() - t0
 
     kept_ids = np.array(sorted(set(poses.image_id.tolist()) - set(masks.skipped_images)), dtype=np.int64)

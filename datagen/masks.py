@@ -325,44 +325,95 @@ class MaskResult:
     runtime_s: float
 
 
+_WORKER: dict[str, Any] = {}
+
+
+def _init_mask_objects(catalogue: CatalogueView, camera: Camera, config: MaskConfig, terrain: Any,
+                       images_dir: str | None) -> None:
+    """Worker state from objects already in memory (in this process, or pickled to a worker)."""
+    _WORKER.update(catalogue=catalogue, camera=camera, config=config, terrain=terrain, images_dir=images_dir)
+
+
+def _init_mask_files(catalogue_path: str, dem: str | None, camera: dict, config: MaskConfig,
+                     images_dir: str | None) -> None:
+    """Worker state loaded from files (each worker builds its own terrain and k-d trees)."""
+    from datagen.terrain_sampling import load_terrain
+
+    view, _ = read_catalogue_view(catalogue_path)
+    terrain = load_terrain(catalogue_path, dem=dem) if config.check_terrain_occlusion else None
+    _init_mask_objects(view, Camera.from_dict(camera), config, terrain, images_dir)
+
+
+def _mask_item(item: tuple[int, np.ndarray, np.ndarray]) -> tuple[int, str | None, Any]:
+    """Ground truth of one pose: (image_id, problem with its image or None, (annotations, kept, truth))."""
+    image_id, position, R = item
+    camera = _WORKER["camera"]
+    if _WORKER["images_dir"] is not None:
+        problem = check_image_file(Path(_WORKER["images_dir"]) / f"{image_id:06d}.png", camera)
+        if problem is not None:
+            return image_id, problem, None
+    truth = image_ground_truth(_WORKER["catalogue"], position, R, camera, _WORKER["config"], _WORKER["terrain"])
+    anns, kept = coco_annotations_for_image(image_id, truth.crater_id, truth.ellipses, camera, first_annotation_id=1)
+    return image_id, None, (anns, kept, truth)
+
+
 def write_ground_truth(out_dir: str | Path, poses: PoseSet, camera: Camera, catalogue: CatalogueView,
                        config: MaskConfig, terrain: Any = None, images_dir: str | Path | None = None,
-                       progress: bool = True, warn: Callable[[str], None] | None = None) -> MaskResult:
+                       progress: bool = True, warn: Callable[[str], None] | None = None, workers: int = 1,
+                       executor: str = "process", ray_address: str | None = None,
+                       catalogue_path: str | Path | None = None, dem: str | Path | None = None) -> MaskResult:
     """Project the catalogue for every pose and write ``gt_ellipses.parquet`` and ``annotations.json``.
 
     Parameters
     ----------
     out_dir : dataset folder.
-    poses, camera, catalogue : the true poses, intrinsics and craters.
+    poses : the true poses (positions m and attitudes ``R_moon_from_cam``, ``MOON_FIXED``).
+    camera : intrinsics (pixels).
+    catalogue : the craters (rim centres m in ``MOON_FIXED``, semi-axes m, angle rad).
     config : the filters.
     terrain : height model for the line-of-sight test (None: the test is skipped).
     images_dir : when given and present, every pose's image must exist there, decode, and have
         the camera's size; poses whose image is missing or corrupt are reported by file name
         through ``warn`` and left out of both files. None: ground truth for every pose.
+    workers, executor, ray_address : :func:`stella.io.runner.run_items`. With more than one
+        worker or on Ray, each worker loads ``catalogue_path`` (and ``dem``) itself.
+
+    Returns
+    -------
+    MaskResult : counts, skipped images, rejections per filter.
     """
+    from stella.io.runner import run_items
+
     started = time.perf_counter()
     out = Path(out_dir)
     warn = warn or (lambda message: tqdm.write(message))
-    skipped: dict[int, str] = {}
     check = images_dir is not None and Path(images_dir).is_dir()
+    images_arg = str(images_dir) if check else None
+    if workers > 1 or executor != "process":
+        if catalogue_path is None:
+            raise ValueError("workers > 1 or executor 'ray' needs catalogue_path (each worker loads it)")
+        init, init_args = _init_mask_files, (str(catalogue_path), str(dem) if dem else None, camera.to_dict(),
+                                             config, images_arg)
+    else:
+        init, init_args = _init_mask_objects, (catalogue, camera, config, terrain, images_arg)
+    items = [(int(poses.image_id[row]), poses.position_moon[row], poses.R_moon_from_cam[row])
+             for row in range(len(poses))]
+    results = run_items(items, _mask_item, init=init, init_args=init_args, workers=workers, executor=executor,
+                        ray_address=ray_address, chunk_size=4, progress="masks" if progress else None, unit="image")
+    skipped: dict[int, str] = {}
     gt: dict[str, list] = {name: [] for name in GT_COLUMNS}
     images, annotations = [], []
     rejected: dict[str, int] = {}
-    for row in tqdm(range(len(poses)), desc="masks", unit="image", disable=not progress):
-        image_id = int(poses.image_id[row])
-        if check:
-            path = Path(images_dir) / f"{image_id:06d}.png"
-            problem = check_image_file(path, camera)
-            if problem is not None:
-                skipped[image_id] = problem
-                warn(f"warning: {path}: {problem}; image skipped")
-                continue
-        truth = image_ground_truth(catalogue, poses.position_moon[row], poses.R_moon_from_cam[row], camera,
-                                   config, terrain)
+    for image_id, problem, value in results:
+        if problem is not None:
+            skipped[image_id] = problem
+            warn(f"warning: {Path(images_dir) / f'{image_id:06d}.png'}: {problem}; image skipped")
+            continue
+        anns, kept, truth = value
         for name, n in truth.rejected.items():
             rejected[name] = rejected.get(name, 0) + n
-        anns, kept = coco_annotations_for_image(image_id, truth.crater_id, truth.ellipses, camera,
-                                                first_annotation_id=len(annotations) + 1)
+        for k, ann in enumerate(anns):  # annotation ids run over the whole file
+            ann["id"] = len(annotations) + 1 + k
         _count(rejected, REJECT_EMPTY_MASK, int((~kept).sum()))
         annotations.extend(anns)
         images.append({"id": image_id, "file_name": image_file_name(image_id),

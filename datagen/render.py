@@ -580,6 +580,12 @@ def _init_worker(catalogue_path: str | None, dem: str | None, config: RenderConf
     _WORKER["camera"] = Camera.from_dict(camera)
 
 
+def _init_with_terrain(terrain: Any, config: RenderConfig, camera: dict, threads: int) -> None:
+    """In-process initialiser with a height model already in memory."""
+    _init_worker(None, None, config, camera, threads)
+    _WORKER["terrain"] = terrain
+
+
 def _render_task(task: tuple[int, list, list, list, str]) -> tuple[int, float, str | None]:
     """Render one pose and write its PNG atomically; returns (image_id, seconds, error or None)."""
     from stella.io import atomic_write_bytes
@@ -607,19 +613,22 @@ class RenderRunResult:
 
 def render_poses(poses: Any, camera: Camera, catalogue_path: str | None, out_dir: str, config: RenderConfig,
                  force: bool = False, workers: int = 1, use_ray: bool = False, threads: int | None = None,
-                 dem: str | None = None, progress: bool = True, terrain: Any = None) -> RenderRunResult:
+                 dem: str | None = None, progress: bool = True, terrain: Any = None, executor: str = "process",
+                 ray_address: str | None = None) -> RenderRunResult:
     """Render every pose of a :class:`datagen.random_poses.PoseSet` to ``out_dir/images/{image_id:06d}.png``.
 
     Resumable: an existing image is kept unless ``force``. ``workers`` processes on this machine
     (each with ``threads`` torch threads; default: the cores shared out), or a Ray cluster with
-    ``use_ray`` (``pip install .[cluster]``; Ray's ``multiprocessing.Pool`` over the cluster).
-    ``threads`` torch threads per process (default 1).
+    ``executor="ray"`` (or ``use_ray``; ``pip install .[cluster]``), joining ``ray_address``: the
+    runner of :func:`stella.io.runner.run_items`. ``threads`` torch threads per process (default 1).
     ``catalogue_path`` None renders the bare sphere; ``terrain`` (a height model already in
     memory) replaces the catalogue's terrain when rendering in this process (``workers=1``).
     """
     from pathlib import Path
 
     from tqdm import tqdm
+
+    from stella.io.runner import run_items
 
     started = time.perf_counter()
     images = Path(out_dir) / "images"
@@ -645,47 +654,29 @@ def render_poses(poses: Any, camera: Camera, catalogue_path: str | None, out_dir
     init_args = (catalogue_path, dem, config, camera.to_dict(), threads)
     failed: dict[int, str] = {}
     seconds: list[float] = []
-    bar = tqdm(total=len(tasks), desc="render", unit="image", disable=not progress)
 
-    def collect(item: tuple[int, float, str | None]) -> None:
-        image_id, dt, error = item
-        if error is None:
-            seconds.append(dt)
-        else:
-            failed[image_id] = error
-            tqdm.write(f"warning: image {image_id:06d}: {error}; not rendered")
-        bar.update(1)
+    def collect(_: int, items: list[tuple[int, float, str | None]]) -> None:
+        for image_id, dt, error in items:
+            if error is None:
+                seconds.append(dt)
+            else:
+                failed[image_id] = error
+                tqdm.write(f"warning: image {image_id:06d}: {error}; not rendered")
 
-    if tasks and use_ray:
-        try:
-            from ray.util.multiprocessing import Pool as RayPool
-        except ImportError:
-            raise InputError("--ray needs Ray: pip install 'stella-cbn[cluster]'") from None
-        with RayPool(processes=workers if workers > 1 else None, initializer=_init_worker, initargs=init_args) as pool:
-            for item in pool.imap_unordered(_render_task, tasks):
-                collect(item)
-    elif tasks and workers > 1:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
-
-        context = mp.get_context("spawn")  # torch and fork do not mix
-        with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_init_worker,
-                                 initargs=init_args) as pool:
-            for item in pool.map(_render_task, tasks, chunksize=1):
-                collect(item)
-    elif tasks:
-        previous = torch.get_num_threads()
-        if terrain is not None:
-            _init_worker(None, None, config, camera.to_dict(), threads)
-            _WORKER["terrain"] = terrain
-        else:
-            _init_worker(*init_args)
-        try:
-            for task in tasks:
-                collect(_render_task(task))
-        finally:
-            torch.set_num_threads(previous)
-    bar.close()
+    if use_ray:
+        executor = "ray"
+    init, init_arguments = _init_worker, init_args
+    if terrain is not None:
+        if workers > 1 or executor != "process":
+            raise ValueError("an in-memory terrain renders in this process only (workers=1, executor='process')")
+        init, init_arguments = _init_with_terrain, (terrain, config, camera.to_dict(), threads)
+    previous = torch.get_num_threads()
+    try:
+        run_items(tasks, _render_task, init=init, init_args=init_arguments, workers=workers, executor=executor,
+                  ray_address=ray_address, chunk_size=1, progress="render" if progress else None, unit="image",
+                  on_chunk=collect)
+    finally:
+        torch.set_num_threads(previous)  # the in-process worker set its own thread count
     return RenderRunResult(rendered=len(seconds), skipped_existing=skipped, failed=failed,
                            seconds_per_image=float(np.mean(seconds)) if seconds else float("nan"),
                            wall_s=time.perf_counter() - started)

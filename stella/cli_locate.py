@@ -33,7 +33,10 @@ def register(app: typer.Typer) -> None:
         catalogue: Path = typer.Option(..., help="catalogue.parquet"),
         camera: Path = typer.Option(..., help="camera.json"),
         out: Path = typer.Option(..., help="estimates.parquet to write"),
-        workers: int = typer.Option(1, help="worker processes (>= 1)"),
+        workers: int = typer.Option(1, help="worker processes or Ray actors (>= 1)"),
+        executor: str = typer.Option("process", help="process (a local process pool) or ray"),
+        ray_address: Optional[str] = typer.Option(None, help="Ray cluster to join (default $RAY_ADDRESS, "
+                                                  "else a local Ray)"),
         min_inliers: List[int] = typer.Option([], "--min-inliers", help="also write method core-X rows (repeatable)"),
         config: Optional[Path] = typer.Option(None, help="YAML with 'identify', 'pose' and 'min_axis_px' sections"),
         set_: List[str] = typer.Option([], "--set", help="override a config value, e.g. identify.epsilon=15"),
@@ -44,7 +47,7 @@ def register(app: typer.Typer) -> None:
         _check_range("--workers", workers, 1, None)
         cfg = load_config(LocateConfig, config, set_)
         counts = locate_files(detections, priors, catalogue, camera, out, cfg, min_inliers=min_inliers,
-                              workers=workers)
+                              workers=workers, executor=executor, ray_address=ray_address)
         typer.echo(" ".join(f"{k}={v}" for k, v in counts.items()) + f" -> {out}")
 
     @app.command("simulate-detections")

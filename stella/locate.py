@@ -3,32 +3,28 @@
 :func:`locate_image` is the per-image pipeline; :func:`locate_files` runs it over the files of
 CONVENTIONS.md (``detections.parquet``, ``priors.parquet``, ``catalogue.parquet``,
 ``camera.json``) and writes ``estimates.parquet``, with a progress bar, worker processes and
-resumption: finished images are kept in ``<out>.parts/`` and skipped when the command is run
-again, so an interrupted run loses at most one chunk.
+resumption (:func:`stella.io.runner.run_items`): finished chunks are kept in ``<out>.parts/`` and
+skipped when the command is run again, so an interrupted run loses at most one chunk.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Iterable, Sequence
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
-import pyarrow.parquet as pq
 from threadpoolctl import threadpool_limits
-from tqdm import tqdm
 
-from stella.errors import InputError
-from stella.geometry import Camera, matrix_to_quaternion, quaternion_to_matrix
+from stella.geometry import Camera, matrix_to_quaternion
 from stella.identify import IdentifyConfig, effective_epsilon, identify_craters, match_at_position
-from stella.io import atomic_write_json, atomic_write_table, build_manifest, read_json, sha256_file
+from stella.io import atomic_write_json, atomic_write_table, build_manifest, sha256_file
 from stella.io.readers import read_camera, read_detections, read_priors  # noqa: F401 (re-exported)
+from stella.io.runner import remove_chunks, run_items
 from stella.io.schema import check_known_ids
 from stella.pose import PoseConfig, estimate_pose
 from stella.types import CraterSet, PoseEstimate, PosePrior, failed_estimate
@@ -154,12 +150,9 @@ def _init_worker(catalogue_path: str, camera: Camera, config: LocateConfig) -> N
     _WORKER["config"] = config
 
 
-def _run_chunk(items: list[tuple[int, np.ndarray, PosePrior]]) -> list[tuple[int, PoseEstimate]]:
-    out = []
-    for image_id, detections, prior in items:
-        estimate = locate_image(detections, prior, _WORKER["index"], _WORKER["camera"], _WORKER["config"])
-        out.append((image_id, estimate))
-    return out
+def _locate_item(item: tuple[int, np.ndarray, PosePrior]) -> tuple[int, PoseEstimate]:
+    image_id, detections, prior = item
+    return image_id, locate_image(detections, prior, _WORKER["index"], _WORKER["camera"], _WORKER["config"])
 
 
 def _matches_table(results: Sequence[tuple[int, PoseEstimate]]) -> pa.Table:
@@ -179,10 +172,26 @@ def _matches_table(results: Sequence[tuple[int, PoseEstimate]]) -> pa.Table:
 def locate_files(detections_path: str | Path, priors_path: str | Path, catalogue_path: str | Path,
                  camera_path: str | Path, out_path: str | Path, config: LocateConfig = LocateConfig(),
                  min_inliers: Sequence[int] = (), workers: int = 1, chunk_size: int = 16,
-                 progress: bool = True) -> dict:
+                 progress: bool = True, executor: str = "process", ray_address: str | None = None) -> dict:
     """Run STELLA-core over every image that has a prior; write ``estimates.parquet``.
 
-    Images with a prior but no detection rows get ``no-detections``. Returns the status counts.
+    Parameters
+    ----------
+    detections_path : ``detections.parquet`` (ellipses in pixels, theta in rad).
+    priors_path : ``priors.parquet`` (positions m and attitudes in ``MOON_FIXED``; bounds m, deg).
+    catalogue_path : ``catalogue.parquet``.
+    camera_path : ``camera.json``.
+    out_path : ``estimates.parquet`` to write; ``<stem>.matches.parquet`` and
+        ``<stem>.manifest.json`` go beside it, finished chunks into ``<name>.parts/`` until done.
+    config : STELLA-core settings.
+    min_inliers : also write ``core-X`` rows for each X.
+    workers, executor, ray_address : :func:`stella.io.runner.run_items`.
+
+    Returns
+    -------
+    dict : image counts per status of method ``core``.
+
+    Images with a prior but no detection rows get ``no-detections``.
     """
     out_path = Path(out_path)
     det_ids, ellipses = read_detections(detections_path)
@@ -194,58 +203,22 @@ def locate_files(detections_path: str | Path, priors_path: str | Path, catalogue
     det_ids, ellipses = det_ids[order], ellipses[order]
     ids = np.array(sorted(priors), dtype=np.int64)
     lows, highs = np.searchsorted(det_ids, ids, side="left"), np.searchsorted(det_ids, ids, side="right")
-    per_image = {int(i): ellipses[lo:hi] for i, lo, hi in zip(ids, lows, highs)}
+    items = [(int(i), ellipses[lo:hi], priors[int(i)]) for i, lo, hi in zip(ids, lows, highs)]
 
     parts = out_path.with_name(out_path.name + ".parts")
-    parts.mkdir(parents=True, exist_ok=True)
     # Finished chunks are reused only by a run with the same inputs and settings.
     run_key = {"config": dataclasses.asdict(config), "min_inliers": list(min_inliers),
                "inputs": {name: sha256_file(p) for name, p in (("detections", detections_path), ("priors", priors_path),
                                                               ("catalogue", catalogue_path), ("camera", camera_path))}}
-    key_file = parts / "run.json"
-    if key_file.is_file() and read_json(key_file) != json.loads(json.dumps(run_key)):
-        for stale in parts.glob("*.parquet"):
-            stale.unlink()
-        if progress:
-            tqdm.write(f"note: {parts} came from other inputs or settings; starting again")
-    atomic_write_json(key_file, run_key)
-    done: set[int] = set()
-    for part in sorted(parts.glob("part-*.parquet")):
-        done.update(int(i) for i in pq.read_table(part, columns=["image_id"]).column("image_id").to_pylist())
-    todo = [int(i) for i in ids if i not in done]
-    chunks = [[(i, per_image[i], priors[i]) for i in todo[k:k + chunk_size]] for k in range(0, len(todo), chunk_size)]
-    next_part = len(list(parts.glob("part-*.parquet")))
-
-    def save(results: list[tuple[int, PoseEstimate]]) -> None:
-        nonlocal next_part
-        ids = [i for i, _ in results]
-        ests = [e for _, e in results]
-        atomic_write_table(parts / f"matches-{next_part:06d}.parquet", _matches_table(results))
-        atomic_write_table(parts / f"part-{next_part:06d}.parquet", estimates_table(ids, ests, min_inliers))
-        next_part += 1
-
-    bar = tqdm(total=len(priors), initial=len(done), desc="locate", unit="img", disable=not progress)
-    if workers <= 1:
-        _init_worker(str(catalogue_path), camera, config)
-        for chunk in chunks:
-            results = _run_chunk(chunk)
-            save(results)
-            bar.update(len(results))
-    else:
-        with ProcessPoolExecutor(max_workers=workers, initializer=_init_worker,
-                                 initargs=(str(catalogue_path), camera, config)) as pool:
-            for results in pool.map(_run_chunk, chunks):
-                save(results)
-                bar.update(len(results))
-    bar.close()
-
-    tables = [pq.read_table(p) for p in sorted(parts.glob("part-*.parquet"))]
-    table = pa.concat_tables(tables) if tables else estimates_table([], [], min_inliers)
+    results = run_items(items, _locate_item, init=_init_worker, init_args=(str(catalogue_path), camera, config),
+                        workers=workers, executor=executor, ray_address=ray_address, chunk_size=chunk_size,
+                        chunk_dir=parts, key=run_key, progress="locate" if progress else None, unit="img")
+    table = estimates_table([i for i, _ in results], [e for _, e in results], min_inliers)
     table = table.sort_by([("image_id", "ascending"), ("method", "ascending")])
-    match_tables = [pq.read_table(p) for p in sorted(parts.glob("matches-*.parquet"))]
     atomic_write_table(out_path, table)
-    if match_tables:
-        atomic_write_table(out_path.with_name(out_path.stem + ".matches.parquet"), pa.concat_tables(match_tables))
+    matches = _matches_table(results)
+    if matches.num_rows or results:
+        atomic_write_table(out_path.with_name(out_path.stem + ".matches.parquet"), matches)
     core = table.filter(pc.equal(table.column("method"), "core"))
     statuses = core.column("status").to_pylist()
     counts = {s: statuses.count(s) for s in sorted(set(statuses) | set(STATUSES))}
@@ -256,9 +229,7 @@ def locate_files(detections_path: str | Path, priors_path: str | Path, catalogue
                               counts={"images": len(statuses), **counts},
                               runtime_s={"median": float(np.median(runtimes)) if runtimes.size else None,
                                          "p95": float(np.percentile(runtimes, 95)) if runtimes.size else None},
-                              min_inliers=list(min_inliers), workers=workers)
+                              min_inliers=list(min_inliers), workers=workers, executor=executor)
     atomic_write_json(out_path.with_name(out_path.stem + ".manifest.json"), manifest)
-    for p in [*parts.glob("*.parquet"), key_file]:
-        p.unlink()
-    parts.rmdir()
+    remove_chunks(parts)
     return counts

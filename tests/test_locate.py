@@ -296,8 +296,6 @@ def test_metrics_against_hand_computed_errors(tmp_path):
 def test_locate_resumes_and_restarts_on_new_settings(tmp_path):
     import dataclasses
 
-    import pyarrow as pa
-
     from stella.io import sha256_file
     from stella.locate import LocateConfig, locate_files
 
@@ -311,17 +309,18 @@ def test_locate_resumes_and_restarts_on_new_settings(tmp_path):
             tmp_path / "camera.json", tmp_path / "est.parquet")
     locate_files(*args, chunk_size=1, progress=False)
     full = pq.read_table(tmp_path / "est.parquet").to_pydict()
-    first_row = {k: [v[0]] for k, v in full.items()}
-    first_row["n_matches"] = [12345]  # marks the chunk as the interrupted run's
 
     def interrupted_run(settings: LocateConfig) -> None:
-        """What a run with these settings leaves behind when stopped after image 0."""
+        """What a run with these settings leaves behind when stopped after image 0 (stella.io.runner's parts)."""
+        from stella.io.runner import _open_chunks, _save_chunk
+        from stella.types import failed_estimate
+
         parts = tmp_path / "est.parquet.parts"
-        parts.mkdir()
         key = {"config": dataclasses.asdict(settings), "min_inliers": [],
                "inputs": {n: sha256_file(p) for n, p in zip(("detections", "priors", "catalogue", "camera"), args[:4])}}
-        atomic_write_json(parts / "run.json", key)
-        atomic_write_table(parts / "part-000000.parquet", pa.table(first_row))
+        _open_chunks(parts, key, n_items=3, chunk_size=1)
+        # n_matches 12345 marks the chunk as the interrupted run's
+        _save_chunk(parts, 0, [(full["image_id"][0], failed_estimate("cid-failed", 0.0, 12345))])
 
     interrupted_run(LocateConfig())
     locate_files(*args, chunk_size=1, progress=False)  # same settings: resumes, keeps image 0's chunk
