@@ -3,7 +3,7 @@
 Truth: the CRESENT-365 orbit (a = 1837.7 km, e = 3.8e-4, i = 90 deg, RAAN = 227 deg, argp = 295 deg,
 nu = 91 deg in ORBIT_INERTIAL at 2025-02-20T00:00:00 UTC, one epoch every 1200 s for 365 days,
 mu = 4902.800066e9 m^3/s^2 of DE421), propagated with ``stella.geometry.kepler`` and rotated to
-MOON_FIXED (IAU_MOON) with ``datagen.spice``. Fixes: a random subset of the epochs with isotropic
+MOON_FIXED (IAU_MOON) with ``stella.io.spice``. Fixes: a random subset of the epochs with isotropic
 Gaussian noise of ``noise`` m *per axis* (3-D RMS sqrt(3) times larger) and a fraction of outliers
 displaced by 10 km in a random direction, written as ``estimates.parquet`` (method core-6; the
 other epochs have status ``no-pose``) next to ``poses.parquet`` (with the true positions, which
@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
-from datagen.spice import kernel_pool
+from stella.io.spice import kernel_pool
 from stella.geometry.kepler import elements_to_state, propagate_two_body
 from stella.io import atomic_write_table
 from stella.od.api import ODConfig

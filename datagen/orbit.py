@@ -33,7 +33,7 @@ from tqdm import tqdm
 
 from datagen.config import OrbitConfig
 from datagen.pangu import write_flight_file
-from datagen.spice import SpicePool, invert_state_transform, kernel_pool
+from stella.io.spice import SpicePool, invert_state_transform, kernel_pool
 from stella.config import to_mapping
 from stella.errors import ConfigError, SpiceError
 from stella.geometry import (

@@ -81,7 +81,7 @@ def _utc_plus_seconds(base_utc: str, seconds: np.ndarray) -> tuple[list[str], np
     Over the span of a dataset's stamps (hours) no leap second falls and TDB - UTC changes by
     microseconds, so ``et = et(base) + seconds``.
     """
-    from datagen.spice import kernel_pool
+    from stella.io.spice import kernel_pool
 
     base = _dt.datetime.fromisoformat(base_utc)
     stamps = [(base + _dt.timedelta(seconds=float(s))).strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3] for s in seconds]

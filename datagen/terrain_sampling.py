@@ -24,6 +24,7 @@ import numpy as np
 
 from stella.errors import InputError
 from stella.geometry import MOON_RADIUS_M
+from stella.io import cache_dir
 
 
 class HeightModel(Protocol):
@@ -60,12 +61,7 @@ def load_terrain(catalogue: Any, dem: str | Path | None = None) -> Any:
 # the default synthetic world
 # ----------------------------------------------------------------------------------------------
 
-def stella_cache_dir() -> Path:
-    """``$STELLA_CACHE_DIR``, else ``$XDG_CACHE_HOME/stella``, else ``~/.cache/stella``."""
-    if os.environ.get("STELLA_CACHE_DIR"):
-        return Path(os.environ["STELLA_CACHE_DIR"])
-    base = Path(os.environ["XDG_CACHE_HOME"]) if os.environ.get("XDG_CACHE_HOME") else Path.home() / ".cache"
-    return base / "stella"
+stella_cache_dir = cache_dir  # the one resolver, stella.io.cache_dir
 
 
 @dataclass(frozen=True)

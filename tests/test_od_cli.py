@@ -8,7 +8,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from datagen.spice import kernel_pool
+from stella.io.spice import kernel_pool
 from stella.cli import app
 from stella.cli_support import run_app
 from stella.geometry.kepler import elements_to_state, propagate_two_body

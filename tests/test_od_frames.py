@@ -1,10 +1,10 @@
-"""MOON_FIXED <-> ORBIT_INERTIAL for the OD, through datagen.spice (embedded default kernels)."""
+"""MOON_FIXED <-> ORBIT_INERTIAL for the OD, through stella.io.spice (embedded default kernels)."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from datagen.spice import kernel_pool
+from stella.io.spice import kernel_pool
 from stella.geometry.kepler import elements_to_state, propagate_two_body
 from stella.od import determine_orbit
 from stella.od.frames import inertial_to_moon, moon_to_inertial, spice_frames

@@ -32,7 +32,7 @@ from datagen.orbit import (
     poses_table,
 )
 from datagen.pangu import read_flight_file, rotation_to_yaw_pitch_roll, yaw_pitch_roll_to_rotation
-from datagen.spice import kernel_pool
+from stella.io.spice import kernel_pool
 from stella.cli_support import run_app
 from stella.errors import ConfigError
 from stella.geometry import (

@@ -1,4 +1,4 @@
-"""Tests of datagen.spice: the embedded DE421 kernel set, time, frames, the Sun, errors, scoping.
+"""Tests of stella.io.spice: the embedded DE421 kernel set, time, frames, the Sun, errors, scoping.
 
 Reference values carry their provenance. The kernel cache goes to a temporary folder
 (``STELLA_CACHE_DIR``), so tests never touch the user's cache.
@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from datagen import spice
-from datagen.spice import (
+from stella.io import spice
+from stella.io.spice import (
     MOON_NUT_PREC_ANGLES_DEG_PER_DAY,
     MOON_NUT_PREC_DEC_DEG,
     MOON_NUT_PREC_PM_DEG,

@@ -24,6 +24,18 @@ from stella import __version__
 from stella.errors import InputError
 
 
+def cache_dir() -> Path:
+    """The one STELLA cache folder: ``$STELLA_CACHE_DIR``, else ``$XDG_CACHE_HOME/stella``, else ``~/.cache/stella``.
+
+    SPICE kernels built from the de421 package and the default synthetic world live here.
+    """
+    if os.environ.get("STELLA_CACHE_DIR"):
+        return Path(os.environ["STELLA_CACHE_DIR"]).expanduser()
+    if os.environ.get("XDG_CACHE_HOME"):
+        return Path(os.environ["XDG_CACHE_HOME"]).expanduser() / "stella"
+    return Path.home() / ".cache" / "stella"
+
+
 def _current_umask() -> int:
     mask = os.umask(0)
     os.umask(mask)

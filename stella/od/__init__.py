@@ -3,7 +3,7 @@
 Entry point: :func:`determine_orbit` (arrays in, :class:`OrbitDetermination` out). The pieces:
 ``gibbs`` (initial orbit), ``fit`` (robust batch fit with continuation), ``propagators``
 (two-body, J2), ``gating`` (OD-gated core), ``frames`` (MOON_FIXED <-> ORBIT_INERTIAL through
-``datagen.spice``), ``tables`` (the files of ``stella od``).
+``stella.io.spice``), ``tables`` (the files of ``stella od``).
 """
 
 from stella.od.api import ODConfig, OrbitDetermination, determine_orbit

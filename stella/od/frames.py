@@ -1,4 +1,4 @@
-"""MOON_FIXED <-> ORBIT_INERTIAL for the OD: the thin layer over ``datagen.spice``.
+"""MOON_FIXED <-> ORBIT_INERTIAL for the OD: the thin layer over ``stella.io.spice``.
 
 A Keplerian orbit holds in an inertial frame, the fixes are Moon-fixed: every fix is rotated at its
 own epoch with ``R_inertial_from_moon(t)`` (``SpicePool.orbit_inertial_from_moon_fixed``: the
@@ -40,11 +40,11 @@ class SpiceFrames:
 @contextlib.contextmanager
 def spice_frames(reference_et_s: float, meta_kernel: str | None = None,
                  moon_frame: str = "IAU_MOON") -> Iterator[SpiceFrames]:
-    """Open a SPICE kernel pool (``datagen.spice.kernel_pool``) for the OD; valid inside the block.
+    """Open a SPICE kernel pool (``stella.io.spice.kernel_pool``) for the OD; valid inside the block.
 
     ``reference_et_s`` fixes ORBIT_INERTIAL (the mission start: the first epoch of the epochs file).
     """
-    from datagen.spice import kernel_pool  # the project's only SPICE module
+    from stella.io.spice import kernel_pool  # the project's only SPICE module
 
     with kernel_pool(meta_kernel=meta_kernel, moon_frame=moon_frame) as pool:
         def provider(et_s: np.ndarray) -> np.ndarray:
