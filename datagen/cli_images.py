@@ -84,12 +84,12 @@ def masks_command(
 ) -> None:
     """Project the catalogue with the true poses: gt_ellipses.parquet and COCO annotations.json."""
     from datagen.masks import MaskConfig, read_catalogue_view, write_ground_truth
-    from stella.io.readers import read_camera, read_poses
+    from stella.io.dataset import Dataset
     from datagen.terrain_sampling import load_terrain
 
     mask_config = load_config(MaskConfig, config, overrides)
-    poses = read_poses(dataset / "poses.parquet")
-    camera = read_camera(dataset / "camera.json")
+    folder = Dataset(dataset)
+    poses, camera = folder.poses, folder.camera
     view, _ = read_catalogue_view(catalogue)
     terrain = load_terrain(str(catalogue), dem=str(dem) if dem else None) if mask_config.check_terrain_occlusion else None
     images_dir = images if images is not None else dataset / "images"
