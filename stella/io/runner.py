@@ -152,9 +152,7 @@ def remove_chunks(chunk_dir: str | os.PathLike | None) -> None:
 
 
 # ----------------------------------------------------------------------------- executors
-def _run_in_process(task, chunks, init, init_args, on_done) -> None:
-    if init is not None:
-        init(*init_args)
+def _run_in_process(task, chunks, on_done) -> None:
     for index, chunk in chunks:
         on_done(index, _run_chunk(task, chunk))
 
@@ -282,6 +280,9 @@ def run_items(items: Sequence[Any], task: Callable[[Any], Any], *, init: Callabl
     chunk_path = Path(chunk_dir) if chunk_dir is not None else None
     done = _open_chunks(chunk_path, key, len(items), chunk_size) if chunk_path is not None else {}
     todo = [(k, chunk) for k, chunk in all_chunks if k not in done]
+    in_process = executor == "process" and workers == 1
+    if todo and in_process and init is not None:
+        init(*init_args)  # before the progress bar, so that a bad input file is the only line printed
     bar = tqdm(total=len(items), initial=sum(len(r) for r in done.values()), desc=progress or "", unit=unit,
                disable=progress is None)
 
@@ -298,8 +299,8 @@ def run_items(items: Sequence[Any], task: Callable[[Any], Any], *, init: Callabl
             pass
         elif executor == "ray":
             _run_ray(task, todo, init, init_args, workers, ray_address, on_done)
-        elif workers == 1:
-            _run_in_process(task, todo, init, init_args, on_done)
+        elif in_process:
+            _run_in_process(task, todo, on_done)
         else:
             _run_process_pool(task, todo, init, init_args, min(workers, len(todo)), on_done)
     finally:
