@@ -28,6 +28,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from catalogue_tools.index import CatalogueIndex
+from stella.config import load_config
 from stella.geometry import (
     MOON_RADIUS_M,
     Camera,
@@ -37,7 +38,6 @@ from stella.geometry import (
     project_craters,
     surface_error_m,
 )
-from stella.config import load_config
 from stella.locate import LocateConfig, locate_image
 from stella.pose import PoseConfig, estimate_pose
 from stella.simulate import DetectionNoise, draw_prior, simulate_detections

@@ -27,9 +27,9 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
-from stella.io.spice import kernel_pool
 from stella.geometry.kepler import elements_to_state, propagate_two_body
 from stella.io import atomic_write_table
+from stella.io.spice import kernel_pool
 from stella.od.api import ODConfig
 from stella.od.fit import FitSettings
 from stella.od.propagators import J2Propagator

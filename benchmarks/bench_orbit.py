@@ -17,8 +17,8 @@ import numpy as np
 
 from datagen.config import load_orbit_config
 from datagen.orbit import generate_orbit_poses, initial_state_orbit_inertial, orbit_counts, run_orbit, schedule_et
-from stella.io.spice import kernel_pool
 from stella.geometry import nominal_attitude, propagate_two_body
+from stella.io.spice import kernel_pool
 
 REPO = Path(__file__).resolve().parents[1]
 

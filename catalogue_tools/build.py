@@ -14,15 +14,14 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from stella.errors import InputError
-from stella.geometry import MOON_RADIUS_M
-from stella.io import atomic_write_json, atomic_write_table, build_manifest, read_json
-
 from catalogue_tools.dem import Terrain, resolve_dem
 from catalogue_tools.rim import DEFAULT_RIM_POINTS, apply_rim_correction
 from catalogue_tools.robbins import RobbinsFilter, read_robbins_csv
 from catalogue_tools.schema import catalogue_arrays, load_catalogue, meta_path_for, validate_catalogue_table
 from catalogue_tools.synthetic import build_synthetic_catalogue
+from stella.errors import InputError
+from stella.geometry import MOON_RADIUS_M
+from stella.io import atomic_write_json, atomic_write_table, build_manifest, read_json
 
 SOURCES = ("robbins", "synthetic")
 

@@ -34,9 +34,8 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from stella.geometry import Camera
-
 from catalogue_tools.schema import CatalogueArrays, catalogue_arrays, load_catalogue
+from stella.geometry import Camera
 
 #: Default pixel threshold on the semi-major axis of a crater's image.
 DEFAULT_MIN_AXIS_PX = 3.0

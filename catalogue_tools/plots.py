@@ -7,9 +7,8 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from stella.geometry import MOON_RADIUS_M
-
 from catalogue_tools.synthetic import N_GLOBAL_AT_1KM, SFD_SLOPE, mare_fraction_map
+from stella.geometry import MOON_RADIUS_M
 
 MOON_AREA_KM2 = 4.0 * np.pi * (MOON_RADIUS_M / 1000.0) ** 2
 ROBBINS_COUNT_AT_1KM = 1_296_796

@@ -31,9 +31,8 @@ import pyarrow.compute as pc
 import pyarrow.csv as pacsv
 from tqdm import tqdm
 
-from stella.errors import InputError
-
 from catalogue_tools.schema import catalogue_table, crater_columns, in_region
+from stella.errors import InputError
 
 ROBBINS_COLUMNS: tuple[str, ...] = (
     "CRATER_ID", "LAT_CIRC_IMG", "LON_CIRC_IMG", "LAT_ELLI_IMG", "LON_ELLI_IMG", "DIAM_CIRC_IMG",

@@ -35,8 +35,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from stella.errors import InputError
-from stella.io.readers import validate_catalogue
 from stella.geometry import MOON_RADIUS_M
+from stella.io.readers import validate_catalogue
 
 REQUIRED_COLUMNS: tuple[str, ...] = ("crater_id", "lat_deg", "lon_deg", "a_m", "b_m", "theta_rad",
                                      "x_m", "y_m", "z_m", "radius_m", "rim_height_m")

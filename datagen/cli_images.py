@@ -47,8 +47,8 @@ def render_command(
     limit: Optional[int] = typer.Option(None, "--limit", min=0, help="Render only the first N poses."),
 ) -> None:
     """Render every pose (resumable: existing images are kept unless --force)."""
-    from stella.io.readers import read_poses
     from datagen.render import RenderConfig, render_poses
+    from stella.io.readers import read_poses
 
     render_config = load_config(RenderConfig, config, overrides)
     pose_set = read_poses(poses)
@@ -84,8 +84,8 @@ def masks_command(
 ) -> None:
     """Project the catalogue with the true poses: gt_ellipses.parquet and COCO annotations.json."""
     from datagen.masks import MaskConfig, read_catalogue_view, write_ground_truth
-    from stella.io.dataset import Dataset
     from datagen.terrain_sampling import load_terrain
+    from stella.io.dataset import Dataset
 
     mask_config = load_config(MaskConfig, config, overrides)
     folder = Dataset(dataset)

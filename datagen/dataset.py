@@ -29,17 +29,15 @@ import numpy as np
 import pyarrow as pa
 import yaml
 
+from datagen.masks import MaskConfig, read_catalogue_view, write_ground_truth
+from datagen.random_poses import RandomPoseConfig, sample_random_poses
+from datagen.render import RenderConfig, render_poses
+from datagen.terrain_sampling import SyntheticWorldConfig, load_terrain, synthetic_catalogue_path
 from stella.config import load_config, to_mapping
 from stella.errors import ConfigError, InputError
 from stella.geometry import Camera
 from stella.io import atomic_write_bytes, atomic_write_json, atomic_write_table, build_manifest
-
-from datagen.masks import MaskConfig, read_catalogue_view, write_ground_truth
 from stella.io.readers import poses_from_table, read_camera, read_poses
-
-from datagen.random_poses import RandomPoseConfig, sample_random_poses
-from datagen.render import RenderConfig, render_poses
-from datagen.terrain_sampling import SyntheticWorldConfig, load_terrain, synthetic_catalogue_path
 
 #: Catalogues larger than this are referenced by path in the manifest instead of copied.
 COPY_CATALOGUE_MAX_BYTES = 200 * 1024 * 1024

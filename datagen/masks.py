@@ -39,6 +39,7 @@ import numpy as np
 import pyarrow as pa
 from tqdm import tqdm
 
+from datagen.terrain_sampling import line_of_sight_clear
 from stella.errors import ConfigError, InputError
 from stella.geometry import (
     MOON_RADIUS_M,
@@ -51,8 +52,6 @@ from stella.geometry import (
 )
 from stella.io import atomic_write_json, atomic_write_table
 from stella.io.readers import PoseSet
-
-from datagen.terrain_sampling import line_of_sight_clear
 
 GT_COLUMNS = ("image_id", "crater_id", "x_px", "y_px", "a_px", "b_px", "theta_rad")
 COCO_CATEGORY = {"id": 1, "name": "crater", "supercategory": "landform"}

@@ -33,7 +33,6 @@ from tqdm import tqdm
 
 from datagen.config import OrbitConfig
 from datagen.pangu import write_flight_file
-from stella.io.spice import SpicePool, invert_state_transform, kernel_pool
 from stella.config import to_mapping
 from stella.errors import ConfigError, SpiceError
 from stella.geometry import (
@@ -48,6 +47,7 @@ from stella.geometry import (
     propagate_two_body,
 )
 from stella.io import atomic_write_bytes, atomic_write_json, atomic_write_table, build_manifest, sha256_file
+from stella.io.spice import SpicePool, invert_state_transform, kernel_pool
 
 __all__ = ["BORESIGHT_MISSES_MOON", "KEPT", "POSE_COLUMNS", "REASON_NAMES", "SOLAR_ANGLE_ABOVE_MAX",
            "OrbitPoses", "generate_orbit_poses", "orbit_counts", "poses_per_orbit", "poses_table", "run_orbit"]

@@ -19,20 +19,17 @@ from __future__ import annotations
 import datetime as _dt
 import math
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 
-from stella.errors import ConfigError, InputError
+from stella.errors import ConfigError
 from stella.geometry import (
     MOON_RADIUS_M,
-    Camera,
     boresight_sphere_intersection,
     local_enu_frame,
     matrix_to_quaternion,
     nominal_attitude,
-    quaternion_to_matrix,
 )
 from stella.io.readers import PoseSet, poses_from_table, read_camera, read_poses  # noqa: F401 (the readers live in the contract layer)
 

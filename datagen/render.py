@@ -42,10 +42,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from datagen.terrain_sampling import heights_at_unit
 from stella.errors import ConfigError, InputError
 from stella.geometry import MOON_RADIUS_M, Camera
-
-from datagen.terrain_sampling import heights_at_unit
 
 #: Highest possible terrain for the "does the view see the Moon at all" test (Moon: +10.8 km).
 MAX_TERRAIN_HEIGHT_M = 12000.0

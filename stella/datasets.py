@@ -13,6 +13,7 @@ from stella.io.dataset import Dataset
 from stella.io.readers import read_poses as read_pose_set
 from stella.simulate import DetectionNoise, draw_prior, simulate_detections
 
+
 def _dataset_file(dataset: str | Path, name: str) -> Path:
     dataset = Path(dataset)
     if dataset.is_file() and dataset.name == name:

@@ -7,7 +7,6 @@ import dataclasses
 import numpy as np
 
 
-
 @dataclasses.dataclass(frozen=True)
 class CraterSet:
     """Catalogued craters (a whole catalogue or a visibility sub-catalogue).

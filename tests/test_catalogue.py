@@ -13,12 +13,10 @@ import pytest
 from catalogue_tools import robbins
 from catalogue_tools.build import BuildConfig, build_catalogue, catalogue_summary
 from catalogue_tools.cli import app
-from catalogue_tools.dem import (CraterRelief, GriddedDEM, Terrain, crater_depth_m, crater_rim_height_m,
-                                 embedded_dem, read_dem)
+from catalogue_tools.dem import CraterRelief, GriddedDEM, Terrain, crater_depth_m, crater_rim_height_m, embedded_dem, read_dem
 from catalogue_tools.rim import apply_rim_correction, rim_heights_m, rim_sample_points
 from catalogue_tools.robbins import ROBBINS_COLUMNS, RobbinsFilter, read_robbins_csv
-from catalogue_tools.schema import (catalogue_arrays, catalogue_table, crater_columns, latlon_to_unit,
-                                    load_catalogue, meta_path_for)
+from catalogue_tools.schema import catalogue_arrays, catalogue_table, crater_columns, latlon_to_unit, load_catalogue, meta_path_for
 from catalogue_tools.synthetic import build_synthetic_catalogue, mare_fraction_map
 from stella.cli_support import run_app
 from stella.errors import InputError

@@ -14,10 +14,18 @@ import numpy as np
 import pytest
 
 from catalogue_tools.index import CatalogueIndex
-from catalogue_tools.synthetic import build_synthetic_catalogue
-from stella.geometry import (MOON_RADIUS_M, Camera, axis_angle_to_matrix, ellipses_in_image, nominal_attitude,
-                             project_craters, project_points, rim_points_moon)
 from catalogue_tools.schema import catalogue_arrays, latlon_to_unit
+from catalogue_tools.synthetic import build_synthetic_catalogue
+from stella.geometry import (
+    MOON_RADIUS_M,
+    Camera,
+    axis_angle_to_matrix,
+    ellipses_in_image,
+    nominal_attitude,
+    project_craters,
+    project_points,
+    rim_points_moon,
+)
 
 
 @pytest.fixture(scope="module")

@@ -10,12 +10,12 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from test_locate import make_mini_dataset
 
 from stella.cli_support import run_app
 from stella.errors import InputError
 from stella.io import atomic_write_table
 from stella.io.readers import read_matches
-from test_locate import make_mini_dataset
 
 STELLA_COMMANDS = {
     "simulate-detections": lambda d: ["simulate-detections", "--dataset", str(d), "--out", str(d / "out_det.parquet")],

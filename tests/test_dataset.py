@@ -14,10 +14,10 @@ from typer.testing import CliRunner
 from datagen import cli_images
 from datagen.dataset import SplitConfig, load_dataset_config, make_split
 from datagen.random_poses import RandomPoseConfig, poses_from_table, sample_random_poses
-from stella.io.spice import kernel_pool
 from stella.errors import InputError
 from stella.geometry import MOON_RADIUS_M, boresight_sphere_intersection, off_nadir_angle
 from stella.io import read_table
+from stella.io.spice import kernel_pool
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 

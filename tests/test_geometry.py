@@ -7,7 +7,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from stella.errors import InputError
 from stella.geometry import (
     BEHIND_CAMERA,
     BEYOND_LIMB,

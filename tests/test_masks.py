@@ -6,9 +6,9 @@ import json
 import math
 
 import cv2
-from matplotlib.path import Path
 import numpy as np
 import pytest
+from matplotlib.path import Path
 from pycocotools import mask as mask_utils
 
 from datagen.masks import (

@@ -8,11 +8,11 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from stella.io.spice import kernel_pool
 from stella.cli import app
 from stella.cli_support import run_app
 from stella.geometry.kepler import elements_to_state, propagate_two_body
 from stella.io import atomic_write_table
+from stella.io.spice import kernel_pool
 
 MU = 4902.800066e9
 

@@ -15,8 +15,7 @@ from stella.od import ODConfig, determine_orbit
 from stella.od.fit import FitSettings
 from stella.od.gating import gate_fixes
 from stella.od.gibbs import circular_initial_orbit, gibbs_velocity, herrick_gibbs_velocity, initial_orbit
-from stella.od.propagators import (J2Propagator, TwoBodyPropagator, j2_acceleration, j2_gravity_gradient,
-                                   two_body_position_jacobian)
+from stella.od.propagators import J2Propagator, TwoBodyPropagator, j2_acceleration, j2_gravity_gradient, two_body_position_jacobian
 
 MU = 4902.800066e9  # DE421 lunar GM (m^3/s^2)
 # The CRESENT-365 orbit (paper section 3.2 / issue 7): near-circular, polar.

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from stella.io.spice import kernel_pool
 from stella.geometry.kepler import elements_to_state, propagate_two_body
+from stella.io.spice import kernel_pool
 from stella.od import determine_orbit
 from stella.od.frames import inertial_to_moon, moon_to_inertial, spice_frames
 

@@ -32,7 +32,6 @@ from datagen.orbit import (
     poses_table,
 )
 from datagen.pangu import read_flight_file, rotation_to_yaw_pitch_roll, yaw_pitch_roll_to_rotation
-from stella.io.spice import kernel_pool
 from stella.cli_support import run_app
 from stella.errors import ConfigError
 from stella.geometry import (
@@ -45,6 +44,7 @@ from stella.geometry import (
     state_to_elements,
 )
 from stella.io import read_table
+from stella.io.spice import kernel_pool
 
 REPO = Path(__file__).resolve().parents[1]
 REFERENCE_CONFIG = REPO / "configs" / "cresent365.yaml"

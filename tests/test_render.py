@@ -5,6 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
+import torch
 
 from catalogue_tools.dem import CraterRelief, Terrain
 from catalogue_tools.rim import apply_rim_correction
@@ -13,8 +14,6 @@ from datagen.masks import CatalogueView, MaskConfig, write_ground_truth
 from datagen.random_poses import pose_table_from_arrays, poses_from_table
 from datagen.render import RenderConfig, encode_png, lunar_lambert, render_poses, render_view, value_noise
 from stella.geometry import MOON_RADIUS_M, Camera, local_enu_frame, nominal_attitude, project_craters
-
-import torch
 
 CLEAN = RenderConfig(roughness_octaves=0, albedo_variation=0.0, grid_margin_px=16, terrain_step_px=1)
 

@@ -13,7 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stella.io import spice
+from stella.errors import SpiceError
+from stella.geometry import rotation_matrix_x, rotation_matrix_z
+from stella.io import sha256_file, spice
 from stella.io.spice import (
     MOON_NUT_PREC_ANGLES_DEG_PER_DAY,
     MOON_NUT_PREC_DEC_DEG,
@@ -30,9 +32,6 @@ from stella.io.spice import (
     loaded_kernels,
     moon_rotation_variables,
 )
-from stella.errors import SpiceError
-from stella.geometry import rotation_matrix_x, rotation_matrix_z
-from stella.io import sha256_file
 
 J2000_JD = 2451545.0
 EPOCHS_UTC = ["1995-06-01T00:00:00", "2001-03-15T06:00:00", "2010-09-01T12:00:00",
