@@ -8,11 +8,11 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from datagen.spice import kernel_pool
 from stella.cli import app
 from stella.cli_support import run_app
 from stella.geometry.kepler import elements_to_state, propagate_two_body
 from stella.io import atomic_write_table
+from stella.io.spice import kernel_pool
 
 MU = 4902.800066e9
 
@@ -87,7 +87,7 @@ def test_od_command_writes_od_and_gated_rows(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("case, expected", [
-    (dict(nan_row=4), "field 'y_m'"),
+    (dict(nan_row=4), "column 'y_m', row 4: value nan"),
     (dict(swap_epochs=True), "row 11 is not after row 10"),
     (dict(n_ok=4, n_outliers=0), "4 valid fixes"),
 ])

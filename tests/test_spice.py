@@ -1,4 +1,4 @@
-"""Tests of datagen.spice: the embedded DE421 kernel set, time, frames, the Sun, errors, scoping.
+"""Tests of stella.io.spice: the embedded DE421 kernel set, time, frames, the Sun, errors, scoping.
 
 Reference values carry their provenance. The kernel cache goes to a temporary folder
 (``STELLA_CACHE_DIR``), so tests never touch the user's cache.
@@ -13,8 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from datagen import spice
-from datagen.spice import (
+from stella.errors import SpiceError
+from stella.geometry import rotation_matrix_x, rotation_matrix_z
+from stella.io import sha256_file, spice
+from stella.io.spice import (
     MOON_NUT_PREC_ANGLES_DEG_PER_DAY,
     MOON_NUT_PREC_DEC_DEG,
     MOON_NUT_PREC_PM_DEG,
@@ -30,9 +32,6 @@ from datagen.spice import (
     loaded_kernels,
     moon_rotation_variables,
 )
-from stella.errors import SpiceError
-from stella.geometry import rotation_matrix_x, rotation_matrix_z
-from stella.io import sha256_file
 
 J2000_JD = 2451545.0
 EPOCHS_UTC = ["1995-06-01T00:00:00", "2001-03-15T06:00:00", "2010-09-01T12:00:00",
