@@ -1,17 +1,17 @@
 # CPU training on 256 px crops of CRESENT+-like 1024 x 1024 renders: about 90 minutes on 2 cores
-# for ~1,700 steps of batch 2 (resumable: rerun with --resume after an interruption).
+# for ~5,400 steps of batch 2 (resumable: rerun with --resume after an interruption).
 #   datagen dataset --config configs/cresent_plus.yaml --out runs/cplus --limit 360 --workers 2
 #   train cda --config configs/train_cda_cpu.yaml --dataset runs/cplus --out runs/cda_cpu
 name: cda_cpu
 seed: 0
-epochs: 8
+epochs: 10
 batch_size: 2
 loader_workers: 0
-threads: 2
+threads: 1                 # one thread: two threads sharing busy cores ran a step 10x slower
 data:
   crop_px: 256
-  samples_per_image: 2       # two different crops of each training image per epoch
-  max_val_images: 12         # whole 1024 px validation images, evenly over the split
+  samples_per_image: 5       # five different crops of each training image per epoch
+  max_val_images: 16         # whole 1024 px validation images, evenly over the split
 model:
   pretrained: true
 optim:

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Optional
+
 import typer
 
 from stella.cli_support import make_main
@@ -52,6 +55,48 @@ def od_command(
                f"{result.runtime_s:.2f} s -> {table_path}, {sidecar}")
     if not result:
         raise typer.Exit(code=1)
+
+
+@app.command("detect")
+def detect_command(
+    checkpoint: Path = typer.Option(..., "--checkpoint", help="A train cda checkpoint, e.g. checkpoints/cda_cpu.pt."),
+    dataset: Optional[Path] = typer.Option(None, "--dataset", "-d", help="A dataset folder (its images/)."),
+    images: Optional[Path] = typer.Option(None, "--images", help="Any folder of 8/16-bit PNG or TIFF images "
+                                                                 "(id = numeric file name, else sorted position)."),
+    out: Path = typer.Option(..., "--out", "-o", help="detections.parquet to write (manifest beside it)."),
+    split: Optional[str] = typer.Option(None, "--split", help="With --dataset: only this split (train/val/test)."),
+    threshold: Optional[float] = typer.Option(None, "--threshold", help="Confidence threshold (default: the "
+                                                                         "checkpoint's best-F1 threshold)."),
+    device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
+    workers: int = typer.Option(1, "--workers", help="Worker processes (each one torch thread)."),
+    executor: str = typer.Option("process", "--executor", help="process (a local process pool) or ray."),
+    ray_address: Optional[str] = typer.Option(None, "--ray-address", help="Ray cluster to join "
+                                                                          "(default $RAY_ADDRESS, else a local one)."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+) -> None:
+    """Crater detection: masks of a checkpoint's Mask R-CNN -> ellipses (detections.parquet)."""
+    from stella.detect import detect_images, images_of_dataset, images_of_folder
+    from stella.errors import InputError
+    from stella.io.dataset import Dataset
+
+    if (dataset is None) == (images is None):
+        raise InputError("--dataset / --images: give exactly one of them")
+    if device not in ("cpu", "cuda"):
+        raise InputError(f"--device, value {device!r}: expected cpu or cuda")
+    if device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise InputError("--device cuda: no CUDA device is available here")
+    if dataset is not None:
+        items, source = images_of_dataset(Dataset(dataset), split), str(dataset)
+    else:
+        items, source = images_of_folder(images), str(images)
+    result = detect_images(checkpoint, items, out, threshold=threshold, device=device, workers=workers,
+                           executor=executor, ray_address=ray_address, progress=progress, source=source)
+    typer.echo(f"detect: {result.n_detections} craters in {result.n_images} images "
+               f"({result.n_detections / max(result.n_images, 1):.1f} per image) at threshold {result.threshold:.2f}, "
+               f"{result.seconds_per_image:.2f} s per image -> {result.out}")
 
 
 from stella.cli_locate import register as _register_locate  # noqa: E402

@@ -21,7 +21,6 @@ from typing import Sequence
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-from tqdm import tqdm
 
 from stella.errors import InputError
 from stella.io import atomic_write_json, atomic_write_table, build_manifest, sha256_file
@@ -43,7 +42,6 @@ class DetectResult:
     n_detections: int
     threshold: float
     seconds_per_image: float
-    resumed_images: int
 
 
 def images_of_folder(folder: str | Path) -> list[tuple[int, Path]]:
@@ -90,11 +88,52 @@ def prediction_to_ellipses(prediction) -> tuple[np.ndarray, np.ndarray]:
     return np.array(ellipses).reshape(-1, 5), np.asarray(scores, dtype=float)
 
 
-def _empty_columns() -> dict[str, list]:
-    return {name: [] for name in DETECTION_COLUMNS}
+_WORKER: dict = {}
 
 
-def _table(columns: dict[str, list]) -> pa.Table:
+def _images_key(items: Sequence[tuple[int, Path]]) -> str:
+    """Hash of the image ids, files, sizes and modification times (a changed image is redone)."""
+    digest = hashlib.sha256()
+    for image_id, path in items:
+        stat = Path(path).stat()
+        digest.update(f"{image_id}:{Path(path).resolve()}:{stat.st_size}:{stat.st_mtime_ns};".encode())
+    return digest.hexdigest()
+
+
+def _init_detector(checkpoint: str, device: str, threads: int | None) -> None:
+    """Runner ``init``: load the detector once per worker."""
+    import torch
+
+    from training.checkpoint import load_detector
+
+    if threads is not None:
+        torch.set_num_threads(int(threads))
+    _WORKER["model"], _ = load_detector(checkpoint, device=device)
+    _WORKER["device"] = device
+
+
+def _detect_task(item: tuple[int, str, float]) -> tuple[int, np.ndarray, np.ndarray, float]:
+    """Runner ``task``: one image -> (image_id, ellipses (N, 5), scores (N,), inference s)."""
+    from training.data import load_image
+    from training.inference import predict
+
+    image_id, path, threshold = item
+    image = load_image(path)
+    started = time.perf_counter()
+    prediction = predict(_WORKER["model"], [image], device=_WORKER["device"])[0].above(threshold)
+    seconds = time.perf_counter() - started
+    ellipses, scores = prediction_to_ellipses(prediction)
+    return int(image_id), ellipses, scores, seconds
+
+
+def detections_table(results: Sequence[tuple[int, np.ndarray, np.ndarray, float]]) -> pa.Table:
+    """The detections schema (CONVENTIONS.md) from per-image ellipses and scores."""
+    columns: dict[str, list] = {name: [] for name in DETECTION_COLUMNS}
+    for image_id, ellipses, scores, _ in results:
+        columns["image_id"].append(np.full(scores.size, image_id, dtype=np.int64))
+        for k, name in enumerate(DETECTION_COLUMNS[1:6]):
+            columns[name].append(ellipses[:, k].astype(float))
+        columns["score"].append(scores.astype(float))
     arrays = {}
     for name in DETECTION_COLUMNS:
         values = np.concatenate(columns[name]) if columns[name] else np.zeros(0)
@@ -102,17 +141,9 @@ def _table(columns: dict[str, list]) -> pa.Table:
     return pa.table(arrays)
 
 
-def _run_key(checkpoint_sha: str, threshold: float, items: Sequence[tuple[int, Path]]) -> str:
-    digest = hashlib.sha256()
-    digest.update(f"{checkpoint_sha}|{threshold:.6f}|".encode())
-    for image_id, path in items:
-        stat = path.stat()
-        digest.update(f"{image_id}:{path.resolve()}:{stat.st_size}:{stat.st_mtime_ns};".encode())
-    return digest.hexdigest()[:16]
-
-
 def detect_images(checkpoint: str | Path, items: Sequence[tuple[int, Path]], out: str | Path,
-                  threshold: float | None = None, device: str = "cpu", threads: int | None = None,
+                  threshold: float | None = None, device: str = "cpu", threads: int | None = 1,
+                  workers: int = 1, executor: str = "process", ray_address: str | None = None,
                   progress: bool = True, source: str | None = None) -> DetectResult:
     """Detect craters on ``items`` = ``[(image_id, path), ...]`` and write ``out`` (Parquet).
 
@@ -123,70 +154,50 @@ def detect_images(checkpoint: str | Path, items: Sequence[tuple[int, Path]], out
     out : the detections table; ``<out stem>.manifest.json`` beside it records the checkpoint,
         the threshold and the file of every image id.
     threshold : confidence threshold (None: the checkpoint's best-F1 threshold).
-    """
-    import torch
+    device : ``cpu`` or ``cuda``.
+    threads : torch threads per worker (1 keeps workers from oversubscribing the cores).
+    workers, executor, ray_address : :func:`stella.io.runner.run_items` (resumable chunks).
 
-    from training.checkpoint import load_detector
-    from training.data import load_image
-    from training.inference import predict
+    Returns
+    -------
+    DetectResult : counts, the threshold used and the mean inference time per image.
+    """
+    from stella.io.runner import remove_chunks, run_items
+    from training.checkpoint import load_checkpoint
 
     started = time.perf_counter()
     out = Path(out)
     if out.exists() and out.is_dir():
         raise InputError(f"{out}: is a folder; --out names the detections file")
-    if threads is not None:
-        torch.set_num_threads(int(threads))
-    model, ckpt = load_detector(checkpoint, device=device)
+    ckpt = load_checkpoint(checkpoint)
     if threshold is None:
         threshold = float(ckpt.get("threshold", 0.5))
     if not 0.0 <= threshold <= 1.0:
         raise InputError(f"--threshold, value {threshold!r}: must lie in [0, 1]")
     checkpoint_sha = sha256_file(checkpoint)
-    key = _run_key(checkpoint_sha, threshold, items)
-    parts_dir = out.with_name(f".{out.name}.parts-{key}")
-    parts_dir.mkdir(parents=True, exist_ok=True)
-    chunks = [list(items[k:k + CHUNK_IMAGES]) for k in range(0, len(items), CHUNK_IMAGES)]
-    resumed = 0
-    infer_s, inferred = 0.0, 0
-    bar = tqdm(total=len(items), desc="detect", unit="image", disable=not progress)
-    for index, chunk in enumerate(chunks):
-        part = parts_dir / f"part-{index:05d}.parquet"
-        if part.is_file():
-            resumed += len(chunk)
-            bar.update(len(chunk))
-            continue
-        columns = _empty_columns()
-        for image_id, path in chunk:
-            image = load_image(path)
-            t0 = time.perf_counter()
-            prediction = predict(model, [image], device=device)[0].above(threshold)
-            infer_s += time.perf_counter() - t0
-            inferred += 1
-            ellipses, scores = prediction_to_ellipses(prediction)
-            columns["image_id"].append(np.full(scores.size, image_id, dtype=np.int64))
-            for k, name in enumerate(DETECTION_COLUMNS[1:6]):
-                columns[name].append(ellipses[:, k])
-            columns["score"].append(scores)
-            bar.update(1)
-        atomic_write_table(part, _table(columns))
-    bar.close()
-    tables = [pq.read_table(parts_dir / f"part-{k:05d}.parquet") for k in range(len(chunks))]
-    table = pa.concat_tables(tables) if tables else _table(_empty_columns())
+    key = {"checkpoint": checkpoint_sha, "threshold": threshold, "images": _images_key(items), "device": device}
+    chunk_dir = out.with_name(f".{out.name}.parts")
+    tasks = [(int(image_id), str(path), float(threshold)) for image_id, path in items]
+    results = run_items(tasks, _detect_task, init=_init_detector, init_args=(str(checkpoint), device, threads),
+                        workers=workers, executor=executor, ray_address=ray_address, chunk_size=CHUNK_IMAGES,
+                        chunk_dir=chunk_dir, key=key, progress="detect" if progress else None, unit="image")
+    table = detections_table(results)
     atomic_write_table(out, table)
-    per_image = infer_s / inferred if inferred else float("nan")
+    seconds = [r[3] for r in results]
+    per_image = float(np.mean(seconds)) if seconds else float("nan")
     manifest = build_manifest(
-        "stella detect", config={"threshold": threshold, "device": device, "min_semi_minor_px": MIN_SEMI_MINOR_PX},
+        "stella detect", config={"threshold": threshold, "device": device, "threads": threads,
+                                 "min_semi_minor_px": MIN_SEMI_MINOR_PX},
         inputs={"checkpoint": checkpoint},
         counts={"images": len(items), "detections": table.num_rows},
-        source=source, checkpoint_epoch=ckpt.get("epoch"), checkpoint_metrics=ckpt.get("metrics", {}).get("val"),
+        source=source, executor=executor, workers=workers, checkpoint_epoch=ckpt.get("epoch"),
+        checkpoint_metrics=(ckpt.get("metrics") or {}).get("val"),
         images={str(image_id): str(path) for image_id, path in items},
         seconds_per_image=per_image, runtime_s=time.perf_counter() - started)
     atomic_write_json(out.with_name(out.stem + ".manifest.json"), manifest)
-    for part in parts_dir.glob("part-*.parquet"):
-        part.unlink()
-    parts_dir.rmdir()
+    remove_chunks(chunk_dir)
     return DetectResult(out=out, n_images=len(items), n_detections=table.num_rows, threshold=threshold,
-                        seconds_per_image=per_image, resumed_images=resumed)
+                        seconds_per_image=per_image)
 
 
 def read_detection_counts(path: str | Path) -> dict[int, int]:
@@ -194,4 +205,3 @@ def read_detection_counts(path: str | Path) -> dict[int, int]:
     table = pq.read_table(path, columns=["image_id"])
     ids, counts = np.unique(table.column("image_id").to_numpy(), return_counts=True)
     return {int(i): int(c) for i, c in zip(ids, counts)}
-

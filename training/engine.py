@@ -20,7 +20,6 @@ from pycocotools import mask as mask_utils
 
 from training.inference import Prediction, prediction_rles
 
-
 # -- matching and the F1 sweep -------------------------------------------------------------------
 
 def greedy_match(iou: np.ndarray, iou_threshold: float = 0.5) -> np.ndarray:

@@ -24,7 +24,8 @@ from torchvision.models.detection.anchor_utils import AnchorGenerator
 from torchvision.models.detection.backbone_utils import BackboneWithFPN
 from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHead
 from torchvision.models.detection.mask_rcnn import MaskRCNNHeads, MaskRCNNPredictor
-from torchvision.ops import MultiScaleRoIAlign, misc as misc_ops
+from torchvision.ops import MultiScaleRoIAlign
+from torchvision.ops import misc as misc_ops
 from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
 
 from stella.errors import InputError
@@ -77,6 +78,8 @@ def build_backbone(config: ModelConfig, load_imagenet: bool = True) -> BackboneW
         load_imagenet_features(features)
     # Blocks after the last tap (15-18, 0.9 M parameters) feed no FPN level: drop them.
     body = nn.Sequential(OrderedDict((str(i), features[i]) for i in range(TAPPED_BLOCKS[-1] + 1)))
+    for block in range(config.frozen_blocks):
+        body[block].requires_grad_(False)
     return_layers = {str(block): str(level) for level, block in enumerate(TAPPED_BLOCKS)}
     return BackboneWithFPN(body, return_layers=return_layers, in_channels_list=list(TAPPED_CHANNELS),
                            out_channels=config.fpn_channels, extra_blocks=LastLevelMaxPool())
@@ -84,7 +87,8 @@ def build_backbone(config: ModelConfig, load_imagenet: bool = True) -> BackboneW
 
 def build_model(config: ModelConfig, image_size_px: int = 1024, load_imagenet: bool = True) -> MaskRCNN:
     """The crater Mask R-CNN. Images are never resized: ``image_size_px`` only sets the
-    transform's nominal size, and :func:`set_image_size` follows each batch. ``load_imagenet=False`` skips reading the ImageNet file (a checkpoint follows)."""
+    transform's nominal size, and :func:`set_image_size` follows each batch.
+    ``load_imagenet=False`` skips reading the ImageNet file (a checkpoint follows)."""
     backbone = build_backbone(config, load_imagenet)
     channels = config.fpn_channels
     levels = ["0", "1", "2", "3"]

@@ -1,0 +1,230 @@
+"""``train evaluate``: a checkpoint judged on a dataset split as the paper's Table 3 does.
+
+Precision, recall, F1, detections and true positives per image at the best-F1 confidence
+threshold (or a given one), with one-to-one greedy matching at mask IoU > 0.5
+(:mod:`training.engine`); F1 and detections per image by solar-angle bin (the paper's Fig. 8);
+recall by crater-size bin; and the ellipse quality of the true positives (centre, axis and angle
+errors of the fitted ellipse against the ground-truth ellipse), since navigation consumes
+ellipses, not masks. A precision-recall plot is written beside the JSON.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from stella.errors import InputError
+from stella.io import atomic_write_json, build_manifest
+from stella.io.dataset import Dataset
+from training.engine import SweepAccumulator, match_image
+from training.inference import local_mask, predict
+
+#: The paper's Table 3 (STELLA paper, section 5.2).
+PAPER_TABLE3 = {
+    "CRESENT+": {"precision": 0.82, "recall": 0.64, "f1": 0.71, "detections_per_image": 64.16,
+                 "true_positives_per_image": 52.66},
+    "CRESENT-365": {"precision": 0.36, "recall": 0.24, "f1": 0.27, "detections_per_image": 54.76,
+                    "true_positives_per_image": 23.18},
+}
+SOLAR_BINS_DEG = (0.0, 30.0, 45.0, 60.0, 75.0, 90.0, 180.0)
+SIZE_BINS_PX = (0.0, 5.0, 10.0, 20.0, 50.0, math.inf)
+DEFAULT_THRESHOLDS = tuple(round(0.05 * k, 2) for k in range(1, 20))
+
+
+def _angle_error(theta_a: float, theta_b: float) -> float:
+    d = (theta_a - theta_b) % math.pi
+    return min(d, math.pi - d)
+
+
+def _prf(tp: int, pred: int, gt: int) -> tuple[float, float, float]:
+    precision = tp / pred if pred else 0.0
+    recall = tp / gt if gt else 0.0
+    f1 = 2 * precision * recall / (precision + recall) if precision + recall > 0 else 0.0
+    return precision, recall, f1
+
+
+def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: str = "test",
+                        out: str | Path | None = None, threshold: float | None = None, limit: int | None = None,
+                        device: str = "cpu", progress: bool = True, thresholds=DEFAULT_THRESHOLDS) -> dict:
+    """Evaluate a detector checkpoint on a dataset split; returns (and writes) the report dict.
+
+    Parameters
+    ----------
+    checkpoint : ``train cda`` checkpoint.
+    dataset_dir : dataset folder with images and ``annotations.json``.
+    split : ``train``, ``val``, ``test`` or ``all``.
+    threshold : report at this confidence; None: the threshold of best F1 on this split.
+    limit : at most this many images (evenly over the split).
+    """
+    from stella.ellipse_fit import ellipse_from_mask
+    from training.checkpoint import load_detector
+    from training.data import annotations_by_image, load_image
+    from training.train import pick_validation_ids
+
+    started = time.perf_counter()
+    dataset = Dataset(dataset_dir)
+    dataset.require("annotations.json")
+    model, ckpt = load_detector(checkpoint, device=device)
+    ids = pick_validation_ids(dataset, split, limit)
+    by_image = annotations_by_image(dataset)
+    poses = dataset.poses
+    solar = {}
+    if "solar_angle_deg" in poses.table.column_names:
+        values = poses.table.column("solar_angle_deg").to_numpy(zero_copy_only=False)
+        solar = {int(i): float(v) for i, v in zip(poses.image_id, values)}
+    accumulator = SweepAccumulator(np.asarray(thresholds, dtype=float))
+    records = []
+    infer_s = 0.0
+    for image_id in tqdm(ids, desc="evaluate", unit="image", disable=not progress):
+        path = dataset.image_path(int(image_id))
+        if not path.is_file():
+            raise InputError(f"{path}: image not found (the dataset has no rendered image {int(image_id)})")
+        image = load_image(path)
+        anns = by_image.get(int(image_id), [])
+        rles = []
+        for ann in anns:
+            seg = dict(ann["segmentation"])
+            if isinstance(seg["counts"], str):
+                seg["counts"] = seg["counts"].encode("ascii")
+            rles.append(seg)
+        t0 = time.perf_counter()
+        prediction = predict(model, [image], device=device)[0]
+        infer_s += time.perf_counter() - t0
+        iou, matched = match_image(prediction, rles, 0.5)
+        accumulator.add(prediction.scores, matched >= 0, len(rles))
+        gt_ell = np.array([[a["ellipse"][k] for k in ("x_px", "y_px", "a_px", "b_px", "theta_rad")]
+                           if "ellipse" in a else [np.nan] * 5 for a in anns]).reshape(-1, 5)
+        # Ellipses of the matched predictions (fitted once; the threshold is applied later).
+        fits = np.full((prediction.scores.size, 5), np.nan)
+        for d in np.flatnonzero(matched >= 0):
+            x0, y0, mask = local_mask(prediction.mask_probs[d], prediction.boxes[d], prediction.image_size)
+            fit = ellipse_from_mask(mask, x0, y0)
+            if fit is not None:
+                fits[d] = fit
+        records.append({"image_id": int(image_id), "scores": prediction.scores, "matched": matched,
+                        "gt": gt_ell, "fits": fits, "solar_angle_deg": solar.get(int(image_id), float("nan"))})
+    if not records:
+        raise InputError(f"{dataset.root}: split '{split}' has no images to evaluate")
+    best = accumulator.best()
+    t = float(threshold) if threshold is not None else best["threshold"]
+    report = {"checkpoint": str(checkpoint), "dataset": str(dataset.root), "split": split, "images": len(records),
+              "threshold": t, "threshold_source": "given" if threshold is not None else "best F1 on this split",
+              "checkpoint_threshold": ckpt.get("threshold"), "sweep": accumulator.table(),
+              "seconds_per_image": infer_s / len(records)}
+    n_pred = n_tp = n_gt = 0
+    solar_rows = {k: [0, 0, 0, 0] for k in range(len(SOLAR_BINS_DEG) - 1)}  # images, pred, tp, gt
+    size_rows = {k: [0, 0] for k in range(len(SIZE_BINS_PX) - 1)}  # gt, found
+    errors = []
+    for rec in records:
+        keep = rec["scores"] >= t
+        tp_mask = keep & (rec["matched"] >= 0)
+        p, tp, g = int(keep.sum()), int(tp_mask.sum()), rec["gt"].shape[0]
+        n_pred, n_tp, n_gt = n_pred + p, n_tp + tp, n_gt + g
+        s = rec["solar_angle_deg"]
+        if np.isfinite(s):
+            k = int(np.clip(np.searchsorted(SOLAR_BINS_DEG, s, side="right") - 1, 0, len(SOLAR_BINS_DEG) - 2))
+            row = solar_rows[k]
+            row[0] += 1
+            row[1] += p
+            row[2] += tp
+            row[3] += g
+        found = np.zeros(g, dtype=bool)
+        found[rec["matched"][tp_mask]] = True
+        for gi in range(g):
+            a = rec["gt"][gi, 2]
+            if np.isfinite(a):
+                k = int(np.searchsorted(SIZE_BINS_PX, a, side="right") - 1)
+                size_rows[k][0] += 1
+                size_rows[k][1] += int(found[gi])
+        for d in np.flatnonzero(tp_mask):
+            fit, gt = rec["fits"][d], rec["gt"][rec["matched"][d]]
+            if np.isfinite(fit).all() and np.isfinite(gt).all():
+                errors.append([math.hypot(fit[0] - gt[0], fit[1] - gt[1]), fit[2] - gt[2], fit[3] - gt[3],
+                               _angle_error(fit[4], gt[4]) if gt[2] / gt[3] > 1.2 else np.nan, gt[2]])
+    precision, recall, f1 = _prf(n_tp, n_pred, n_gt)
+    n = len(records)
+    report["table3"] = {"precision": precision, "recall": recall, "f1": f1,
+                        "detections_per_image": n_pred / n, "true_positives_per_image": n_tp / n,
+                        "ground_truth_per_image": n_gt / n}
+    report["by_solar_angle"] = []
+    for k, (images, p, tp, g) in solar_rows.items():
+        if images:
+            pr, rc, f = _prf(tp, p, g)
+            report["by_solar_angle"].append({"solar_angle_deg": [SOLAR_BINS_DEG[k], SOLAR_BINS_DEG[k + 1]],
+                                             "images": images, "precision": pr, "recall": rc, "f1": f,
+                                             "detections_per_image": p / images,
+                                             "true_positives_per_image": tp / images})
+    report["recall_by_size"] = [{"a_px": [SIZE_BINS_PX[k], SIZE_BINS_PX[k + 1]], "ground_truth": g,
+                                 "recall": f / g if g else None} for k, (g, f) in size_rows.items()]
+    err = np.array(errors).reshape(-1, 5)
+    if err.shape[0]:
+        def stats(values: np.ndarray) -> dict:
+            values = values[np.isfinite(values)]
+            if not values.size:
+                return {}
+            return {"median": float(np.median(values)), "p90": float(np.percentile(values, 90)),
+                    "mean": float(np.mean(values))}
+        report["ellipse_quality"] = {
+            "true_positives": int(err.shape[0]),
+            "centre_error_px": stats(err[:, 0]), "a_error_px": stats(err[:, 1]), "b_error_px": stats(err[:, 2]),
+            "abs_a_error_px": stats(np.abs(err[:, 1])), "abs_b_error_px": stats(np.abs(err[:, 2])),
+            "angle_error_deg (a/b > 1.2)": stats(np.degrees(err[:, 3])),
+        }
+    report["runtime_s"] = time.perf_counter() - started
+    if out is not None:
+        out = Path(out)
+        report["manifest"] = build_manifest("train evaluate", config={"split": split, "threshold": t, "limit": limit},
+                                            inputs={"checkpoint": checkpoint, "annotations": dataset.annotations_path},
+                                            counts={"images": n})
+        atomic_write_json(out, report)
+        plot_precision_recall(report, out.with_suffix(".pr.png"))
+    return report
+
+
+def plot_precision_recall(report: dict, path: str | Path) -> Path:
+    """Precision-recall curve over the confidence sweep, the chosen threshold marked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sweep = report["sweep"]
+    figure, axes = plt.subplots(1, 2, figsize=(9, 3.6))
+    axes[0].plot(sweep["recall"], sweep["precision"], marker=".")
+    axes[0].plot(report["table3"]["recall"], report["table3"]["precision"], "r*", ms=12,
+                 label=f"threshold {report['threshold']:.2f}")
+    for name, ref in PAPER_TABLE3.items():
+        axes[0].plot(ref["recall"], ref["precision"], "x", ms=8, label=f"paper {name}")
+    axes[0].set_xlabel("recall")
+    axes[0].set_ylabel("precision")
+    axes[0].set_xlim(0, 1)
+    axes[0].set_ylim(0, 1)
+    axes[0].legend(fontsize=8)
+    for key in ("precision", "recall", "f1"):
+        axes[1].plot(sweep["threshold"], sweep[key], label=key)
+    axes[1].axvline(report["threshold"], color="grey", ls="--", lw=0.8)
+    axes[1].set_xlabel("confidence threshold")
+    axes[1].set_ylim(0, 1)
+    axes[1].legend(fontsize=8)
+    figure.suptitle(f"CDA on {Path(report['dataset']).name} ({report['split']}, {report['images']} images)")
+    figure.tight_layout()
+    path = Path(path)
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+    return path
+
+
+def format_table3(report: dict) -> str:
+    """The paper's Table 3 columns for this evaluation, beside the paper's rows."""
+    rows = [("this checkpoint", report["table3"])] + [(f"paper {k}", v) for k, v in PAPER_TABLE3.items()]
+    lines = [f"{'':18s} {'precision':>9s} {'recall':>7s} {'F1':>6s} {'det/img':>8s} {'TP/img':>7s}"]
+    for name, r in rows:
+        lines.append(f"{name:18s} {r['precision']:9.3f} {r['recall']:7.3f} {r['f1']:6.3f} "
+                     f"{r['detections_per_image']:8.2f} {r['true_positives_per_image']:7.2f}")
+    lines.append(f"threshold {report['threshold']:.2f} ({report['threshold_source']}), {report['images']} images, "
+                 f"{report['seconds_per_image']:.2f} s/image inference")
+    return "\n".join(lines)
