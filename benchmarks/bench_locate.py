@@ -8,10 +8,17 @@ x, y, a, b (and theta), ``--outliers`` spurious and ``--misses`` missed craters.
 uniformly within 11 km / 0.02 deg (paper section 5.1).
 
 Rows: ``core`` (the pipeline), ``core-6`` (safeguard), ``oracle`` (PnC from the prior with
-the true correspondences: the floor for identification and robustness), and the same two with
-the attitude held at the prior (``--hold-attitude`` rows, the authors' public PnC setting).
+the true correspondences and the same pose settings: the floor for identification and
+robustness), and the same two with the attitude held at the prior (``--hold-attitude`` rows, the
+authors' public PnC setting). Where the pose carries a covariance (``sigma_pos_m``), the table
+also gives the RMS over poses of position error / sigma_pos_m ("calibration", 1 = honest).
+
+``--crater-density F`` keeps a seeded random fraction F of the catalogue (the index, the
+identification and the ground truth all see the thinned catalogue): F = 0.16 gives about 48 true
+craters per image, the paper's sparser scenes (issue 14), where F = 1 gives about 296.
 
     python benchmarks/bench_locate.py --scenes 200 --noise 0 0.5 1 2 4
+    python benchmarks/bench_locate.py --scenes 40 --noise 0.5 1 2 --hold-attitude --crater-density 0.16
 
 Prints a table per noise level and writes ``benchmarks/results/locate.json``.
 """
@@ -27,7 +34,10 @@ from pathlib import Path
 import numpy as np
 from threadpoolctl import threadpool_limits
 
+import pyarrow as pa
+
 from catalogue_tools.index import CatalogueIndex
+from catalogue_tools.schema import load_catalogue
 from stella.geometry import (
     MOON_RADIUS_M,
     Camera,
@@ -39,7 +49,7 @@ from stella.geometry import (
 )
 from stella.config import load_config
 from stella.locate import LocateConfig, locate_image
-from stella.pose import PoseConfig, estimate_pose
+from stella.pose import estimate_pose
 from stella.simulate import DetectionNoise, draw_prior, simulate_detections
 from stella.types import CraterSet
 
@@ -98,6 +108,9 @@ def summarise(rows: list[dict]) -> dict:
             "angular_error_deg": {"median": float(np.median(ae)) if ae.size else None},
             "surface_error_m": {"median": float(np.median(se)) if se.size else None},
             "runtime_s": {"median": float(np.median(rt)), "p95": float(np.percentile(rt, 95))},
+            "calibration_rms": (float(np.sqrt(np.mean(np.square([r["position_error_m"] / r["sigma_pos_m"]
+                                                                  for r in ok]))))
+                                if ok and all(np.isfinite(r.get("sigma_pos_m", np.nan)) for r in ok) else None),
             "statuses": {s: sum(1 for r in sel if r["status"] == s) for s in sorted({r["status"] for r in sel})},
         }
     return out
@@ -106,14 +119,14 @@ def summarise(rows: list[dict]) -> dict:
 def print_table(noise: float, summary: dict) -> None:
     print(f"\nnoise {noise} px")
     print(f"{'method':<22} {'pose %':>7} {'pos med m':>10} {'pos p95 m':>10} {'ang med deg':>12} "
-          f"{'surf med m':>11} {'rt med s':>9} {'rt p95 s':>9}  statuses")
+          f"{'surf med m':>11} {'rt med s':>9} {'rt p95 s':>9} {'err/sigma':>9}  statuses")
     for method, s in summary.items():
         def fmt(v, spec):
             return format(v, spec) if v is not None else "-"
         print(f"{method:<22} {100 * s['fraction_with_pose']:>7.1f} {fmt(s['position_error_m']['median'], '10.1f')} "
               f"{fmt(s['position_error_m']['p95'], '10.1f')} {fmt(s['angular_error_deg']['median'], '12.5f')} "
               f"{fmt(s['surface_error_m']['median'], '11.1f')} {s['runtime_s']['median']:>9.3f} "
-              f"{s['runtime_s']['p95']:>9.3f}  {s['statuses']}")
+              f"{s['runtime_s']['p95']:>9.3f} {fmt(s.get('calibration_rms'), '9.2f')}  {s['statuses']}")
 
 
 def plot_sweep(results: dict, path: Path) -> None:
@@ -155,6 +168,8 @@ def main() -> None:
     parser.add_argument("--misses", type=float, default=0.2)
     parser.add_argument("--min-gt-axis-px", type=float, default=4.0)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--crater-density", type=float, default=1.0,
+                        help="keep this seeded random fraction of the catalogue (0.16: ~48 true craters per image)")
     parser.add_argument("--set", dest="overrides", action="append", default=[],
                         help="override a LocateConfig value, e.g. --set rematch_iterations=0")
     parser.add_argument("--hold-attitude", action="store_true", help="also run with the attitude held at the prior")
@@ -169,7 +184,13 @@ def main() -> None:
 
     catalogue = args.catalogue or default_catalogue()
     t0 = time.perf_counter()
-    index = CatalogueIndex(catalogue)
+    table = load_catalogue(catalogue)
+    if not 0 < args.crater_density <= 1:
+        parser.error(f"--crater-density {args.crater_density!r} must lie in (0, 1]")
+    if args.crater_density < 1:
+        keep = np.random.default_rng(1_000_003 + args.seed).random(table.num_rows) < args.crater_density
+        table = table.filter(pa.array(keep))
+    index = CatalogueIndex(table)
     print(f"catalogue {catalogue}: {len(index)} craters, index built in {time.perf_counter() - t0:.1f} s")
     camera = Camera.from_fov(1024, 1024, 60.0)
     variants = [""] + ([" (attitude held)"] if args.hold_attitude else [])
@@ -191,22 +212,27 @@ def main() -> None:
                 craters = CraterSet(arr.crater_id, arr.centres_moon, arr.a_m, arr.b_m, arr.theta_rad).subset(
                     gt_rows[source[real]])
                 t = time.perf_counter()
-                oracle = estimate_pose(det[real], craters, p, camera, config=PoseConfig())
+                oracle = estimate_pose(det[real], craters, p, camera, config=config.pose)
                 oracle = dataclasses.replace(oracle, runtime_s=time.perf_counter() - t)
                 for method, e in ((f"core{suffix}", est), (f"core-6{suffix}", est), (f"oracle{suffix}", oracle)):
                     keep = e.ok and (not method.startswith("core-6") or e.n_inliers >= 6)
                     row = {"method": method, "ok": bool(keep), "status": e.status if (e.ok is False or keep)
                            else "few-inliers", "runtime_s": e.runtime_s, "off_nadir_deg": off_nadir,
-                           "n_detections": int(det.shape[0]), "n_matches": e.n_matches}
+                           "n_detections": int(det.shape[0]), "n_truth": int(gt.shape[0]),
+                           "n_matches": e.n_matches}
                     if keep:
                         row["position_error_m"] = float(np.linalg.norm(e.position_moon - position))
                         row["angular_error_deg"] = float(np.degrees(angular_error_rad(e.R_moon_from_cam, R)))
                         row["surface_error_m"] = float(surface_error_m(e.position_moon, e.R_moon_from_cam, position, R))
+                        row["sigma_pos_m"] = float(getattr(e, "sigma_pos_m", np.nan))
                     rows.append(row)
         summary = summarise(rows)
         summary["detections_per_image"] = {"median": float(np.median([r["n_detections"] for r in rows]))}
-        print_table(noise, {k: v for k, v in summary.items() if k != "detections_per_image"})
-        print(f"median detections per image: {summary['detections_per_image']['median']:.0f}")
+        summary["true_craters_per_image"] = {"median": float(np.median([r["n_truth"] for r in rows]))}
+        print_table(noise, {k: v for k, v in summary.items() if k not in ("detections_per_image",
+                                                                        "true_craters_per_image")})
+        print(f"median detections per image: {summary['detections_per_image']['median']:.0f}, "
+              f"true craters per image: {summary['true_craters_per_image']['median']:.0f}")
         results["levels"][str(noise)] = summary
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2) + "\n")

@@ -7,7 +7,12 @@ MOON_FIXED (IAU_MOON) with ``datagen.spice``. Fixes: a random subset of the epoc
 Gaussian noise of ``noise`` m *per axis* (3-D RMS sqrt(3) times larger) and a fraction of outliers
 displaced by 10 km in a random direction, written as ``estimates.parquet`` (method core-6; the
 other epochs have status ``no-pose``) next to ``poses.parquet`` (with the true positions, which
-``stella od`` must ignore). Then the full path: ``stella.od.tables.run_od_files`` (what the CLI
+``stella od`` must ignore). Each fix carries ``sigma_pos_m`` = sqrt(3) x its per-axis noise (the
+3-D RMS, as ``stella locate`` writes it), which ``stella od`` uses as a weight (issue 14). The
+``mixed`` variants draw each fix's noise from 100 / 300 / 1000 m per axis: weighted by its sigma,
+unweighted (``weight_by_fix_sigma: false``, the fit before issue 14), with every sigma stated 3x
+too large (a constant factor must not matter), and with each stated sigma off by a random factor
+(log-normal, 0.3). Then the full path: ``stella.od.tables.run_od_files`` (what the CLI
 calls) and the error of every output epoch against the truth.
 
 Run: ``python benchmarks/bench_od.py`` (all variants, about a minute on 2 cores) or
@@ -53,6 +58,9 @@ class Variant:
     config: ODConfig = ODConfig()
     days: float = 365.0
     j2_truth: bool = False
+    noise_mix_m: tuple[float, ...] = ()  # per-axis noise of each fix drawn from these (default: noise_m)
+    sigma_factor: float = 1.0            # stated sigma_pos_m = factor x the true one
+    sigma_jitter: float = 0.0            # ... times exp(N(0, jitter)): an imperfect covariance
 
 
 VARIANTS = {
@@ -65,6 +73,13 @@ VARIANTS = {
     "huber": Variant("base, loss huber", config=ODConfig(fit=FitSettings(loss="huber"))),
     "paper": Variant("base, paper objective (L-BFGS-B)", config=ODConfig(fit=FitSettings(loss="mean-distance"))),
     "window30": Variant("base, --window-days 30", config=ODConfig(window_days=30.0)),
+    "mixed": Variant("mixed 100/300/1000 m, weighted by sigma_pos_m", noise_mix_m=(100.0, 300.0, 1000.0)),
+    "mixed-unweighted": Variant("mixed 100/300/1000 m, unweighted", noise_mix_m=(100.0, 300.0, 1000.0),
+                                config=ODConfig(weight_by_fix_sigma=False)),
+    "mixed-sigma3x": Variant("mixed, weighted, every sigma stated 3x", noise_mix_m=(100.0, 300.0, 1000.0),
+                             sigma_factor=3.0),
+    "mixed-jitter": Variant("mixed, weighted, sigma off by log-normal 0.3", noise_mix_m=(100.0, 300.0, 1000.0),
+                            sigma_jitter=0.3),
     "j2truth-2body": Variant("J2 truth 14 d, two-body, 1 arc", days=14.0, n_fixes=310, j2_truth=True),
     "j2truth-2body-w1": Variant("J2 truth 14 d, two-body, 1-day windows", days=14.0, n_fixes=310, j2_truth=True,
                                 config=ODConfig(window_days=1.0)),
@@ -88,22 +103,33 @@ def make_truth(pool, days: float, j2_truth: bool) -> tuple[np.ndarray, np.ndarra
 
 
 def make_fixes(rng: np.random.Generator, et: np.ndarray, truth_moon: np.ndarray, variant: Variant):
-    """Indices (N,) of the epochs with a fix, the fixes (N, 3) and the outlier mask (N,)."""
+    """Indices (N,) of the epochs with a fix, the fixes (N, 3), the outlier mask (N,) and the stated sigma_pos_m (N,)."""
     if variant.per_day:
         day = np.floor((et - et[0]) / 86400.0).astype(int)
         idx = np.array([rng.choice(np.flatnonzero(day == d)) for d in np.unique(day)])
     else:
         idx = np.sort(rng.choice(et.size, size=min(variant.n_fixes, et.size), replace=False))
-    fixes = truth_moon[idx] + rng.normal(0.0, variant.noise_m, (idx.size, 3))
+    if variant.noise_mix_m:
+        noise = rng.choice(np.asarray(variant.noise_mix_m, float), idx.size)
+        fixes = truth_moon[idx] + rng.normal(0.0, 1.0, (idx.size, 3)) * noise[:, None]
+    else:
+        noise = np.full(idx.size, variant.noise_m)
+        fixes = truth_moon[idx] + rng.normal(0.0, variant.noise_m, (idx.size, 3))
     outlier = rng.random(idx.size) < variant.outlier_fraction
     direction = rng.normal(size=(idx.size, 3))
     direction /= np.linalg.norm(direction, axis=1, keepdims=True)
     fixes[outlier] += 10e3 * direction[outlier]
-    return idx, fixes, outlier
+    stated = np.sqrt(3.0) * noise * variant.sigma_factor
+    if variant.sigma_jitter:
+        stated = stated * np.exp(rng.normal(0.0, variant.sigma_jitter, idx.size))
+    return idx, fixes, outlier, stated
 
 
-def write_inputs(folder: Path, et: np.ndarray, truth_moon: np.ndarray, idx: np.ndarray, fixes: np.ndarray) -> None:
+def write_inputs(folder: Path, et: np.ndarray, truth_moon: np.ndarray, idx: np.ndarray, fixes: np.ndarray,
+                 sigma_pos_m: np.ndarray) -> None:
     K = et.size
+    sigma = np.full(K, np.nan)
+    sigma[idx] = sigma_pos_m
     image_id = np.arange(K, dtype=np.int64)
     status = np.array(["no-pose"] * K, dtype=object)
     status[idx] = "ok"
@@ -114,7 +140,8 @@ def write_inputs(folder: Path, et: np.ndarray, truth_moon: np.ndarray, idx: np.n
         "image_id": image_id, "method": ["core-6"] * K, "status": list(status),
         "x_m": xyz[:, 0], "y_m": xyz[:, 1], "z_m": xyz[:, 2],
         "qw": quat[:, 0], "qx": quat[:, 1], "qy": quat[:, 2], "qz": quat[:, 3],
-        "n_matches": np.full(K, 10, np.int64), "n_inliers": np.full(K, 8, np.int64), "runtime_s": np.full(K, 1.0)})
+        "n_matches": np.full(K, 10, np.int64), "n_inliers": np.full(K, 8, np.int64), "runtime_s": np.full(K, 1.0),
+        "sigma_pos_m": sigma})
     atomic_write_table(folder / "poses.parquet", {
         "image_id": image_id, "et_s": et, "x_m": truth_moon[:, 0], "y_m": truth_moon[:, 1], "z_m": truth_moon[:, 2]})
 
@@ -128,10 +155,10 @@ def run_variant(key: str, variant: Variant, seed: int) -> dict:
     rng = np.random.default_rng(seed)
     with kernel_pool() as pool:
         et, _, truth_moon = make_truth(pool, variant.days, variant.j2_truth)
-    idx, fixes, outlier = make_fixes(rng, et, truth_moon, variant)
+    idx, fixes, outlier, stated_sigma = make_fixes(rng, et, truth_moon, variant)
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
-        write_inputs(folder, et, truth_moon, idx, fixes)
+        write_inputs(folder, et, truth_moon, idx, fixes, stated_sigma)
         started = time.perf_counter()
         od, table_path, _ = run_od_files(folder / "estimates.parquet", folder / "poses.parquet",
                                          folder / "od.parquet", method="core-6", config=variant.config)

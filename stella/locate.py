@@ -188,9 +188,15 @@ def read_priors(path: str | Path) -> dict[int, PosePrior]:
 
 def estimates_table(image_ids: Sequence[int], estimates: Sequence[PoseEstimate],
                     min_inliers: Iterable[int] = ()) -> pa.Table:
-    """The ``estimates.parquet`` rows: method ``core`` for every image, plus ``core-X`` rows."""
+    """The ``estimates.parquet`` rows: method ``core`` for every image, plus ``core-X`` rows.
+
+    Besides the CONVENTIONS.md columns, ``sigma_pos_m`` (1-sigma 3-D position uncertainty:
+    sqrt(trace) of the pose covariance's position block, m) and ``sigma_att_deg`` (the same for
+    the attitude's rotation vector, deg); NaN where a row has no pose.
+    """
     rows: dict[str, list] = {k: [] for k in ("image_id", "method", "status", "x_m", "y_m", "z_m", "qw", "qx", "qy",
-                                             "qz", "n_matches", "n_inliers", "runtime_s")}
+                                             "qz", "n_matches", "n_inliers", "runtime_s", "sigma_pos_m",
+                                             "sigma_att_deg")}
     methods = [("core", 0)] + [(f"core-{x}", int(x)) for x in min_inliers]
     for image_id, est in zip(image_ids, estimates):
         q = matrix_to_quaternion(est.R_moon_from_cam) if est.ok else np.full(4, np.nan)
@@ -209,12 +215,16 @@ def estimates_table(image_ids: Sequence[int], estimates: Sequence[PoseEstimate],
             rows["n_matches"].append(int(est.n_matches))
             rows["n_inliers"].append(int(est.n_inliers))
             rows["runtime_s"].append(float(est.runtime_s))
+            rows["sigma_pos_m"].append(est.sigma_pos_m if keep else math.nan)
+            rows["sigma_att_deg"].append(est.sigma_att_deg if keep else math.nan)
     return pa.table({
         "image_id": pa.array(rows["image_id"], pa.int64()), "method": pa.array(rows["method"], pa.string()),
         "status": pa.array(rows["status"], pa.string()),
         **{k: pa.array(rows[k], pa.float64()) for k in ("x_m", "y_m", "z_m", "qw", "qx", "qy", "qz")},
         "n_matches": pa.array(rows["n_matches"], pa.int64()), "n_inliers": pa.array(rows["n_inliers"], pa.int64()),
         "runtime_s": pa.array(rows["runtime_s"], pa.float64()),
+        "sigma_pos_m": pa.array(rows["sigma_pos_m"], pa.float64()),
+        "sigma_att_deg": pa.array(rows["sigma_att_deg"], pa.float64()),
     })
 
 

@@ -1,8 +1,24 @@
-"""Crater-based pose estimation: robust Perspective-n-Crater (PnC) and the inlier safeguard.
+"""Crater-based pose estimation: robust Perspective-n-Crater (PnC), its covariance, the inlier safeguard.
 
 Paper section 4.1.3 (eq. pnc_masked) and DOMAIN.md section 7: minimise the Tukey biweight of the
 ellipse distance between detected and projected catalogued craters over the 6-DoF pose, inside
 the prior's bounds, by iteratively reweighted least squares (IRLS) with SciPy's L-BFGS-B.
+
+Departure (issue 14), ``PoseConfig.prior = "map"`` (the default): a maximum a posteriori fit.
+The prior attitude (star tracker) and position (radio) are weighted evidence, not only a box:
+
+    minimise  sum_i 2 chi(f_i) / sigma^2  +  |x_att / s_att|^2  +  |x_pos / s_pos|^2,  |x| <= 1,
+
+with ``x`` the unit-box parameters below, ``s = prior_*_sigma_factor`` (the prior's standard
+deviation per component in units of the box half-width: a uniform box of half-width ``h`` has
+standard deviation ``h / sqrt(3)``, so the default factor is ``1 / sqrt(3)``) and ``sigma`` the
+detection noise per ellipse parameter, estimated from each image's own residuals (robustly, the
+MAD of the inlier x, y, a, b residuals) after every IRLS step: fit, estimate the scale, refit.
+The first step is the plain data fit (no scale known yet). The box stays a hard limit.
+``prior = "box"`` is the paper's fit (the box only, flat inside) and reproduces its figures.
+Every pose carries a covariance (6, 6): the inverse of the Gauss-Newton information at the
+solution, ``J^T W J / (w_bar sigma^2)`` (Tukey weights ``W``, normalised by their mean over the
+inliers so that ordinary inliers count fully) plus the prior's ``diag(1 / s^2)``.
 
 * Pose parameters ``x = [omega / delta, (r - r_prior) / gamma]``: ``R = R_prior exp([omega]x)``
   (a perturbation in the camera frame), so the bounds are the unit box: each rotation-vector
@@ -45,12 +61,24 @@ class PoseConfig:
     gauss_newton_steps: int = 5
     min_matches: int = 3          # fewer identified craters: status pnc-failed
     fd_step: float = 1e-4         # central-difference step in the unit-box parameters
+    prior: str = "map"            # "map": prior as weighted evidence inside the box; "box": the paper's box only
+    prior_att_sigma_factor: float = 1.0 / np.sqrt(3.0)  # prior std per rotation-vector component / sigma_att_deg
+    prior_pos_sigma_factor: float = 1.0 / np.sqrt(3.0)  # prior std per position component / sigma_pos_m
+    sigma_px: float | None = None  # detection noise per ellipse parameter; None: estimated from each image
+    min_sigma_px: float = 1e-6    # floor of the estimated noise (noise-free data)
 
     def validate(self) -> None:
         from stella.errors import ConfigError
 
         if self.tukey_c <= 0:
             raise ConfigError(f"field 'pose.tukey_c' value {self.tukey_c!r} must be positive")
+        if self.prior not in ("map", "box"):
+            raise ConfigError(f"field 'pose.prior' value {self.prior!r} is not one of 'map', 'box'")
+        for name in ("prior_att_sigma_factor", "prior_pos_sigma_factor", "min_sigma_px"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"field 'pose.{name}' value {getattr(self, name)!r} must be positive")
+        if self.sigma_px is not None and not self.sigma_px > 0:
+            raise ConfigError(f"field 'pose.sigma_px' value {self.sigma_px!r} must be positive")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -137,23 +165,98 @@ def _residuals_and_jacobian(x: np.ndarray, detections: np.ndarray, craters: _Mat
     return r0, J
 
 
-def estimate_pose(detections: np.ndarray, craters: CraterSet, prior: PosePrior, camera: Camera,
-                  initial_position_moon: np.ndarray | None = None,
-                  config: PoseConfig = PoseConfig()) -> PoseEstimate:
-    """Robust PnC for one image from matched detections.
+def _prior_precision(prior: PosePrior, config: PoseConfig) -> np.ndarray:
+    """(6,) prior precision ``1 / s^2`` of the unit-box parameters (0 for the paper's box fit)."""
+    if config.prior == "box":
+        return np.zeros(6)
+    return np.concatenate([np.full(3, config.prior_att_sigma_factor ** -2.0),
+                           np.full(3, config.prior_pos_sigma_factor ** -2.0)])
+
+
+def _free_parameters(prior: PosePrior) -> np.ndarray:
+    """(6,) bool: parameters that can move (a zero half-width holds its block at the prior)."""
+    return np.repeat([prior.sigma_att_deg > 0, prior.sigma_pos_m > 0], 3)
+
+
+def residual_scale_px(residuals: np.ndarray, inlier: np.ndarray, n_parameters: int) -> float:
+    """Robust detection-noise estimate per ellipse parameter from the fit residuals.
 
     Parameters
     ----------
-    detections : (n, 5) detected ellipses, row i matched to ``craters`` row i.
+    residuals : (n, 5) ellipse residuals (x, y, a, b in px, theta in rad) at the fitted pose.
+    inlier : (n,) bool, the matches with a non-zero Tukey weight.
+    n_parameters : number of fitted pose parameters (degrees of freedom taken by the fit).
+
+    Returns
+    -------
+    ``1.4826 * median(|r|) * sqrt(m / (m - n_parameters))`` over the m = 4 n_inlier pixel
+    components (the MAD of zero-mean Gaussian residuals, corrected for the fitted parameters),
+    px. The angle is left out: it is in radians and ill-defined for near-circular images.
+    """
+    pixel = np.abs(residuals[inlier, :4]).ravel()
+    if pixel.size == 0:
+        return float("nan")
+    dof = max(pixel.size - n_parameters, 1)
+    return float(1.4826 * np.median(pixel) * np.sqrt(pixel.size / dof))
+
+
+def pose_covariance(x: np.ndarray, weights: np.ndarray, sigma_px: float, detections: np.ndarray,
+                    craters: CraterSet | _MatchedCraters, prior: PosePrior, camera: Camera,
+                    config: PoseConfig = PoseConfig()) -> np.ndarray:
+    """Covariance (6, 6) of a pose from the Gauss-Newton information at the solution.
+
+    Parameters
+    ----------
+    x : (6,) unit-box pose parameters (see :func:`project_matched`).
+    weights : (n,) Tukey weights of the matches at ``x``.
+    sigma_px : detection noise per ellipse parameter, px.
+    detections : (n, 5) matched detected ellipses.
     craters : the n matched catalogued craters.
-    prior : prior pose and bounds.
+    prior, camera, config : as for :func:`estimate_pose` (the prior precision follows ``config.prior``).
+
+    Returns
+    -------
+    (6, 6) covariance of ``(omega, r)``: ``omega`` the rotation vector of the attitude error in the
+    camera frame (``R = R_hat exp([omega]x)``), rad; ``r`` the camera centre, m, MOON_FIXED. It is
+    ``D H^-1 D`` with ``H = J^T W J / (w_bar sigma^2) + diag(prior precision)`` over the free
+    parameters (``w_bar`` the mean Tukey weight of the inliers, see :func:`_ridge`) and
+    ``D = diag(delta, delta, delta, gamma, gamma, gamma)`` (box half-widths in rad and m); a held
+    block (zero half-width) has zero covariance.
+    """
+    geo = craters if isinstance(craters, _MatchedCraters) else _MatchedCraters.from_craters(craters)
+    _, J = _residuals_and_jacobian(np.asarray(x, float), detections, geo, prior, camera, config.fd_step)
+    inlier = weights > 0
+    w5 = np.repeat(weights / (weights[inlier].mean() if inlier.any() else 1.0), 5)
+    H = (J.T * w5) @ J / sigma_px ** 2 + np.diag(_prior_precision(prior, config))
+    free = _free_parameters(prior)
+    cov = np.zeros((6, 6))
+    cov[np.ix_(free, free)] = np.linalg.pinv(H[np.ix_(free, free)])
+    scale = np.repeat([np.radians(prior.sigma_att_deg), prior.sigma_pos_m], 3)
+    return cov * np.outer(scale, scale)
+
+
+def estimate_pose(detections: np.ndarray, craters: CraterSet, prior: PosePrior, camera: Camera,
+                  initial_position_moon: np.ndarray | None = None,
+                  config: PoseConfig = PoseConfig()) -> PoseEstimate:
+    """Robust PnC for one image from matched detections: MAP (default) or the paper's box fit.
+
+    Parameters
+    ----------
+    detections : (n, 5) detected ellipses ``x_px, y_px, a_px, b_px, theta_rad``, row i matched
+        to ``craters`` row i.
+    craters : the n matched catalogued craters (MOON_FIXED).
+    prior : prior pose (``position_moon`` m, ``R_moon_from_cam``) and box half-widths
+        ``sigma_pos_m`` (per axis, m) and ``sigma_att_deg`` (per rotation-vector component).
     camera : intrinsics.
-    initial_position_moon : start position (the CID estimate); used only if inside the box.
+    initial_position_moon : (3,) start position, m, MOON_FIXED (the CID estimate); used only if
+        inside the box.
+    config : :class:`PoseConfig` (``prior`` picks MAP or box; ``sigma_px`` fixes the noise scale).
 
     Returns
     -------
     PoseEstimate with ``status`` ``ok`` or ``pnc-failed``; ``residuals`` are the final
-    ellipse distances and ``n_inliers`` those within ``config.tukey_c``.
+    ellipse distances, ``n_inliers`` those within the Tukey threshold, ``covariance`` (6, 6)
+    (see :func:`pose_covariance`) and ``sigma_px`` the noise scale the fit used.
     """
     n = detections.shape[0]
     if n < config.min_matches:
@@ -166,9 +269,14 @@ def estimate_pose(detections: np.ndarray, craters: CraterSet, prior: PosePrior, 
             x0[3:] = offset
     bounds = [(-1.0, 1.0)] * 6
     step = config.fd_step
+    precision = _prior_precision(prior, config)
+    n_free = int(_free_parameters(prior).sum())
+
+    def residuals_at(x: np.ndarray) -> np.ndarray:
+        return ellipse_residuals(project_matched(x, craters, prior, camera)[0], detections)
 
     def distances(x: np.ndarray) -> np.ndarray:
-        res = ellipse_residuals(project_matched(x, craters, prior, camera)[0], detections)
+        res = residuals_at(x)
         return np.sqrt(np.sum(res * res, axis=-1))
 
     x = x0
@@ -176,10 +284,13 @@ def estimate_pose(detections: np.ndarray, craters: CraterSet, prior: PosePrior, 
     if not np.all(np.isfinite(f)):
         return PoseEstimate("pnc-failed", np.full(3, np.nan), np.full((3, 3), np.nan), n_matches=n)
     weights = np.ones(n)  # IRLS starts from W = I
+    # Noise scale: fixed, or unknown until the first (data-only) fit has residuals.
+    sigma = config.sigma_px
     previous_cost = np.inf
     for _ in range(config.irls_iterations):
         w5 = np.repeat(weights, 5)
-
+        # IRLS step on sum w f^2 + sigma^2 x^T P x (px^2): the MAP objective times sigma^2.
+        ridge = _ridge(precision, sigma, weights)
         norm = 1.0 / max(float(weights.sum()), 1e-12)  # mean weighted squared distance: O(px^2)
 
         def objective(z: np.ndarray) -> tuple[float, np.ndarray]:
@@ -187,37 +298,63 @@ def estimate_pose(detections: np.ndarray, craters: CraterSet, prior: PosePrior, 
             if not np.all(np.isfinite(r)):
                 return 1e30, np.zeros(6)
             wr = w5 * r
-            return norm * float(r @ wr), 2.0 * norm * (J.T @ wr)
+            return norm * float(r @ wr + z @ (ridge * z)), 2.0 * norm * (J.T @ wr + ridge * z)
 
         # Bounded Gauss-Newton steps first: the pose problem couples translation and rotation
         # strongly (L-BFGS-B alone needs ~80 iterations); L-BFGS-B then finishes from there.
-        x = _gauss_newton_polish(x, weights, detections, craters, prior, camera, config)
+        x = _gauss_newton_polish(x, weights, ridge, detections, craters, prior, camera, config)
         result = minimize(objective, x, jac=True, method="L-BFGS-B", bounds=bounds,
                           options={"maxiter": config.max_iterations, "ftol": 1e-12, "gtol": 1e-9, "maxls": 40})
         candidate = np.clip(result.x, -1.0, 1.0)
+
         def weighted_cost(z: np.ndarray) -> float:
             d = distances(z)
-            return float(np.sum(weights * d * d)) if np.all(np.isfinite(d)) else np.inf
+            return float(np.sum(weights * d * d) + z @ (ridge * z)) if np.all(np.isfinite(d)) else np.inf
 
         if weighted_cost(candidate) <= weighted_cost(x):  # a failed line search must not lose ground
             x = candidate
-        f = distances(x)
+        res = residuals_at(x)
+        f = np.sqrt(np.sum(res * res, axis=-1))
         if not np.all(np.isfinite(f)):
             return PoseEstimate("pnc-failed", np.full(3, np.nan), np.full((3, 3), np.nan), n_matches=n)
         c = _tukey_threshold(f, config)
-        cost = float(np.sum(tukey_loss(f, c)))
         weights = tukey_weights(f, c)
         if np.count_nonzero(weights) < config.min_matches:
             return PoseEstimate("pnc-failed", np.full(3, np.nan), np.full((3, 3), np.nan), n_matches=n)
+        if config.sigma_px is None:
+            sigma = max(residual_scale_px(res, weights > 0, n_free), config.min_sigma_px)
+        cost = float(np.sum(tukey_loss(f, c)) + 0.5 * x @ (_ridge(precision, sigma, weights) * x))
         if abs(previous_cost - cost) <= config.irls_tolerance:
             break
         previous_cost = cost
-    x = _gauss_newton_polish(x, weights, detections, craters, prior, camera, config)
-    f = distances(x)
+    ridge = _ridge(precision, sigma, weights)
+    x = _gauss_newton_polish(x, weights, ridge, detections, craters, prior, camera, config)
+    res = residuals_at(x)
+    f = np.sqrt(np.sum(res * res, axis=-1))
+    c = _tukey_threshold(f, config)
+    final_weights = tukey_weights(f, c)
+    if config.sigma_px is None:
+        sigma = max(residual_scale_px(res, final_weights > 0, n_free), config.min_sigma_px)
+    covariance = pose_covariance(x, final_weights, sigma, detections, craters, prior, camera, config)
     R = prior.R_moon_from_cam @ axis_angle_to_matrix(x[:3] * np.radians(prior.sigma_att_deg))
     r = prior.position_moon + x[3:] * prior.sigma_pos_m
-    c = _tukey_threshold(f, config)
-    return PoseEstimate("ok", r, R, n_matches=n, n_inliers=int(np.sum(f <= c)), residuals=f)
+    return PoseEstimate("ok", r, R, n_matches=n, n_inliers=int(np.sum(f <= c)), residuals=f,
+                        covariance=covariance, sigma_px=float(sigma))
+
+
+def _ridge(precision: np.ndarray, sigma: float | None, weights: np.ndarray) -> np.ndarray:
+    """(6,) prior term of the IRLS objective ``sum w f^2 + x^T diag(ridge) x``, px^2.
+
+    ``precision * sigma^2 * mean(w | w > 0)``: the Tukey weights of ordinary inliers average about
+    0.8 (they down-weight even 2-sigma residuals), so without the mean the image would count for
+    less than its Gaussian information against the prior. No scale yet (the first, data-only
+    step): zeros.
+    """
+    if sigma is None:
+        return np.zeros(6)
+    inlier = weights > 0
+    mean_weight = float(weights[inlier].mean()) if inlier.any() else 1.0
+    return precision * sigma ** 2 * mean_weight
 
 
 def _tukey_threshold(distances: np.ndarray, config: PoseConfig) -> float:
@@ -235,25 +372,37 @@ def _tukey_threshold(distances: np.ndarray, config: PoseConfig) -> float:
     return float(np.clip(config.adaptive_scale * np.median(distances), config.min_c, config.tukey_c))
 
 
-def _gauss_newton_polish(x: np.ndarray, weights: np.ndarray, detections: np.ndarray, craters: _MatchedCraters,
-                         prior: PosePrior, camera: Camera, config: PoseConfig) -> np.ndarray:
-    """Bounded Gauss-Newton steps on ``sum w f^2`` (weights frozen); a step is kept only if it lowers the cost."""
+def _gauss_newton_polish(x: np.ndarray, weights: np.ndarray, ridge: np.ndarray, detections: np.ndarray,
+                         craters: _MatchedCraters, prior: PosePrior, camera: Camera,
+                         config: PoseConfig) -> np.ndarray:
+    """Bounded Gauss-Newton steps on ``sum w f^2 + x^T diag(ridge) x`` (weights frozen).
+
+    ``ridge`` (6,) is the prior precision times sigma^2 (zeros: the paper's box fit). A step is
+    kept only if it lowers the cost.
+    """
     w5 = np.repeat(weights, 5)
+    sqrt_ridge = np.sqrt(ridge)
     r, J = _residuals_and_jacobian(x, detections, craters, prior, camera, config.fd_step)
-    cost = float(r @ (w5 * r))
+    cost = float(r @ (w5 * r) + x @ (ridge * x))
     for _ in range(config.gauss_newton_steps):
-        free = ~(((x <= -1.0) & (J.T @ (w5 * r) > 0)) | ((x >= 1.0) & (J.T @ (w5 * r) < 0)))
+        gradient = J.T @ (w5 * r) + ridge * x
+        free = ~(((x <= -1.0) & (gradient > 0)) | ((x >= 1.0) & (gradient < 0)))
         if not np.any(free):
             break
-        Jf = J[:, free] * np.sqrt(w5)[:, None]
-        step_free, *_ = np.linalg.lstsq(Jf, -np.sqrt(w5) * r, rcond=None)
+        # Prior rows sqrt(ridge) (x + dx) = 0 under the image rows: the MAP normal equations.
+        A = J[:, free] * np.sqrt(w5)[:, None]
+        b = -np.sqrt(w5) * r
+        if np.any(ridge > 0):
+            A = np.vstack([A, np.diag(sqrt_ridge[free])])
+            b = np.concatenate([b, -sqrt_ridge[free] * x[free]])
+        step_free, *_ = np.linalg.lstsq(A, b, rcond=None)
         candidate = x.copy()
         candidate[free] += step_free
         candidate = np.clip(candidate, -1.0, 1.0)
         r_new, J_new = _residuals_and_jacobian(candidate, detections, craters, prior, camera, config.fd_step)
         if not np.all(np.isfinite(r_new)):
             break
-        new_cost = float(r_new @ (w5 * r_new))
+        new_cost = float(r_new @ (w5 * r_new) + candidate @ (ridge * candidate))
         if new_cost > cost:
             break
         x, r, J, cost = candidate, r_new, J_new, new_cost

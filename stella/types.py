@@ -61,6 +61,9 @@ class PoseEstimate:
     ``status`` is ``ok`` or one of ``no-detections``, ``no-candidates``, ``cid-failed``,
     ``pnc-failed``. ``matches`` holds (detection index, crater index into the sub-catalogue)
     pairs used by the pose; ``residuals`` the final ellipse distance of each match.
+    ``covariance`` (6, 6): of the attitude error (rotation vector in the camera frame, rad, first
+    three) and the camera centre (m, MOON_FIXED, last three); NaN without a pose.
+    ``sigma_px``: the detection noise per ellipse parameter that the fit estimated (or was given).
     """
 
     status: str
@@ -72,10 +75,22 @@ class PoseEstimate:
     residuals: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
     matched_crater_id: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     runtime_s: float = 0.0
+    covariance: np.ndarray = dataclasses.field(default_factory=lambda: np.full((6, 6), np.nan))
+    sigma_px: float = float("nan")
 
     @property
     def ok(self) -> bool:
         return self.status == "ok"
+
+    @property
+    def sigma_pos_m(self) -> float:
+        """1-sigma 3-D position uncertainty, sqrt(trace) of the position covariance, m (the expected RMS error)."""
+        return float(np.sqrt(np.trace(self.covariance[3:, 3:])))
+
+    @property
+    def sigma_att_deg(self) -> float:
+        """1-sigma attitude uncertainty, sqrt(trace) of the rotation-vector covariance, deg (the RMS angle)."""
+        return float(np.degrees(np.sqrt(np.trace(self.covariance[:3, :3]))))
 
 
 def failed_estimate(status: str, runtime_s: float = 0.0, n_matches: int = 0) -> PoseEstimate:

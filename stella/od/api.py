@@ -10,6 +10,12 @@ Paper section 4.2 (STELLA-OD) and 5.6 (OD-gated core). Steps:
    rotate back to MOON_FIXED;
 5. gate the fixes against the prediction (``stella.od.gating``).
 
+Fixes that carry their own uncertainty (``fix_sigma_m``, the ``sigma_pos_m`` column of
+``estimates.parquet``) are weighted by it (issue 14): each fix's relative scale is its sigma over
+the median sigma, clipped to ``[1 / max_fix_scale, max_fix_scale]`` so that no single fix rules the
+arc; the common scale is still estimated robustly from the residuals, so a covariance that is
+right only up to a constant factor weights the fixes correctly.
+
 With ``window_days`` the timeline is cut into windows of that length; each is fitted on its own
 fixes plus an overlap on both sides, and predicts only its own epochs.
 """
@@ -44,6 +50,8 @@ class ODConfig:
     window_overlap_fraction: float = 0.25
     gate_k: float = 4.0
     min_fixes: int = 6
+    weight_by_fix_sigma: bool = True  # weight fixes by their sigma_pos_m when the estimates carry it
+    max_fix_scale: float = 10.0       # relative fix scales clipped to [1 / this, this]
 
     def validate(self) -> None:
         """Range checks naming the field."""
@@ -56,6 +64,8 @@ class ODConfig:
             raise ConfigError(f"field 'window_overlap_fraction' value {self.window_overlap_fraction!r} must lie in [0, 2]")
         if not self.gate_k > 0:
             raise ConfigError(f"field 'gate_k' value {self.gate_k!r} must be positive")
+        if not self.max_fix_scale >= 1:
+            raise ConfigError(f"field 'max_fix_scale' value {self.max_fix_scale!r} must be at least 1")
         if self.min_fixes < 3:
             raise ConfigError(f"field 'min_fixes' value {self.min_fixes!r} must be at least 3")
 
@@ -68,7 +78,8 @@ class OrbitDetermination:
     when no rotation was given), ``position_inertial`` / ``velocity_inertial`` (K, 3) in
     ORBIT_INERTIAL, ``sigma_pos_m`` = sqrt(trace) of the 3x3 position covariance (the expected
     RMS of the 3-D error), ``window_index``.
-    Per fix (N,), in the order given: ``fix_residual_m`` |fix - OD|, ``fix_is_outlier``,
+    Per fix (N,), in the order given: ``fix_sigma_m`` per-axis noise sigma the fit assigned
+    it, ``fix_residual_m`` |fix - OD|, ``fix_is_outlier``,
     ``fix_gate_distance`` (Mahalanobis, see ``stella.od.gating``), ``fix_gate_keep``.
     Per window: ``arcs`` (ArcFit: state, covariance, sigma_fix_m, stages), ``initial`` and
     ``windows_et_s`` (start, end) of the epochs each window predicts.
@@ -81,6 +92,7 @@ class OrbitDetermination:
     sigma_pos_m: np.ndarray
     window_index: np.ndarray
     fix_residual_m: np.ndarray
+    fix_sigma_m: np.ndarray
     fix_is_outlier: np.ndarray
     fix_gate_distance: np.ndarray
     fix_gate_keep: np.ndarray
@@ -111,9 +123,38 @@ def _window_edges(t_start: float, t_end: float, window_days: float | None) -> np
     return t_start + length * np.arange(count + 1) if count > 1 else np.array([t_start, t_end])
 
 
+def fix_scales(fix_sigma_m: np.ndarray | None, n_fixes: int, config: ODConfig = ODConfig()) -> np.ndarray:
+    """Relative noise scale (N,) of each fix from its 1-sigma position uncertainty.
+
+    Parameters
+    ----------
+    fix_sigma_m : (N,) 1-sigma position uncertainty of each fix, m (any consistent definition,
+        e.g. sqrt(trace) of its covariance); NaN or non-positive values count as the median.
+        None: no uncertainties, all scales 1.
+    n_fixes : N.
+    config : ``weight_by_fix_sigma`` (False: all ones) and ``max_fix_scale``.
+
+    Returns
+    -------
+    (N,) ``sigma_k / median(sigma)`` clipped to ``[1 / max_fix_scale, max_fix_scale]``.
+    """
+    if fix_sigma_m is None or not config.weight_by_fix_sigma:
+        return np.ones(n_fixes)
+    sigma = np.asarray(fix_sigma_m, float).reshape(-1)
+    if sigma.size != n_fixes:
+        raise ValueError(f"{n_fixes} fixes but {sigma.size} fix sigmas")
+    good = np.isfinite(sigma) & (sigma > 0)
+    if not good.any():
+        return np.ones(n_fixes)
+    median = float(np.median(sigma[good]))
+    relative = np.where(good, sigma / median, 1.0)
+    return np.clip(relative, 1.0 / config.max_fix_scale, config.max_fix_scale)
+
+
 def determine_orbit(fix_et_s: np.ndarray, fix_positions_moon: np.ndarray, output_et_s: np.ndarray,
                     mu_m3_s2: float, config: ODConfig = ODConfig(),
-                    inertial_from_moon: RotationProvider | None = None) -> OrbitDetermination:
+                    inertial_from_moon: RotationProvider | None = None,
+                    fix_sigma_m: np.ndarray | None = None) -> OrbitDetermination:
     """Fit the orbit to the fixes and predict it, with its uncertainty, at every output epoch.
 
     Parameters
@@ -126,6 +167,8 @@ def determine_orbit(fix_et_s: np.ndarray, fix_positions_moon: np.ndarray, output
     config : :class:`ODConfig`.
     inertial_from_moon : callable ``et_s (K,) -> R_inertial_from_moon (K, 3, 3)``
         (``stella.od.frames.spice_frames``); None: the inputs are already inertial.
+    fix_sigma_m : (N,) 1-sigma position uncertainty of each fix, m (``sigma_pos_m`` of the
+        estimates); the fixes are weighted by it (see :func:`fix_scales`). None: unweighted.
 
     Returns
     -------
@@ -153,6 +196,7 @@ def determine_orbit(fix_et_s: np.ndarray, fix_positions_moon: np.ndarray, output
         R_out = np.asarray(inertial_from_moon(t_out), float)
         r_fix = moon_to_inertial(r_fix_moon, R_fix)
 
+    scale = fix_scales(fix_sigma_m, t_fix.size, config)
     propagator = _make_propagator(config, mu_m3_s2)
     t_lo = float(min(t_fix.min(), t_out.min()))
     t_hi = float(max(t_fix.max(), t_out.max()))
@@ -188,7 +232,7 @@ def determine_orbit(fix_et_s: np.ndarray, fix_positions_moon: np.ndarray, output
             used = (t_fix >= lo) & (t_fix <= hi)
         if used.sum() < config.min_fixes:
             raise ValueError(f"window {w} ({start:.0f} .. {end:.0f} s) has only {used.sum()} fixes")
-        t_used, r_used = t_fix[used], r_fix[used]
+        t_used, r_used, scale_used = t_fix[used], r_fix[used], scale[used]
         reference = float(np.median(t_used))
         guesses = ()
         if previous is not None:
@@ -200,11 +244,12 @@ def determine_orbit(fix_et_s: np.ndarray, fix_positions_moon: np.ndarray, output
         if isinstance(propagator, J2Propagator):
             # Continuation with the cheap two-body model, then one J2 stage over the whole arc:
             # over days the two models differ by kilometres, well inside the fit's basin.
-            kepler = fit_arc(TwoBodyPropagator(mu_m3_s2), t_used, r_used, reference, initial.state, config.fit)
+            kepler = fit_arc(TwoBodyPropagator(mu_m3_s2), t_used, r_used, reference, initial.state, config.fit,
+                             scale_used)
             single_stage = dataclasses.replace(config.fit, initial_window_s=4.0 * (t_hi - t_lo) + 1.0)
-            arc = fit_arc(propagator, t_used, r_used, reference, kepler.state, single_stage)
+            arc = fit_arc(propagator, t_used, r_used, reference, kepler.state, single_stage, scale_used)
         else:
-            arc = fit_arc(propagator, t_used, r_used, reference, initial.state, config.fit)
+            arc = fit_arc(propagator, t_used, r_used, reference, initial.state, config.fit, scale_used)
         if not arc.converged:
             messages.append(f"window {w}: fit did not converge in {config.fit.max_iterations} iterations")
         # Predict this window's epochs (and its own fixes) with their covariance.
@@ -216,8 +261,8 @@ def determine_orbit(fix_et_s: np.ndarray, fix_positions_moon: np.ndarray, output
         r_fix_pred, jac_fix = propagator.positions_and_jacobian(arc.state, t_fix[own_fix] - reference)
         residual_vec[own_fix] = r_fix[own_fix] - r_fix_pred
         cov_fix[own_fix] = position_covariance(jac_fix, arc.covariance)
-        sigma_fix[own_fix] = arc.sigma_fix_m
-        outlier[own_fix] = np.linalg.norm(residual_vec[own_fix], axis=1) > config.fit.outlier_threshold * arc.sigma_fix_m
+        sigma_fix[own_fix] = arc.sigma_fix_m * scale[own_fix]
+        outlier[own_fix] = np.linalg.norm(residual_vec[own_fix], axis=1) > config.fit.outlier_threshold * sigma_fix[own_fix]
         fix_window[own_fix] = w
         arcs.append(arc)
         initials.append(initial)
@@ -229,7 +274,7 @@ def determine_orbit(fix_et_s: np.ndarray, fix_positions_moon: np.ndarray, output
     for w in range(n_windows):
         sel = fix_window == w
         if sel.any():
-            gate_distance[sel], gate_keep[sel] = gate_fixes(residual_vec[sel], cov_fix[sel], arcs[w].sigma_fix_m,
+            gate_distance[sel], gate_keep[sel] = gate_fixes(residual_vec[sel], cov_fix[sel], sigma_fix[sel],
                                                             config.gate_k)
     position_moon = pos if R_out is None else inertial_to_moon(pos, R_out)
     sigma_pos = np.sqrt(np.maximum(np.trace(cov_out, axis1=1, axis2=2), 0.0))
@@ -237,6 +282,7 @@ def determine_orbit(fix_et_s: np.ndarray, fix_positions_moon: np.ndarray, output
     return OrbitDetermination(
         et_s=t_out, position_moon=position_moon, position_inertial=pos, velocity_inertial=vel,
         sigma_pos_m=sigma_pos, window_index=window_out, fix_residual_m=np.linalg.norm(residual_vec, axis=1),
+        fix_sigma_m=sigma_fix,
         fix_is_outlier=outlier, fix_gate_distance=gate_distance, fix_gate_keep=gate_keep,
         arcs=tuple(arcs), initial=tuple(initials), windows_et_s=tuple(windows), mu_m3_s2=float(mu_m3_s2),
         propagator=propagator.name, converged=converged, message="; ".join(messages) or "converged",

@@ -18,6 +18,11 @@ fix sigma ``s`` (robust estimate unless given). Losses on ``u = |e_k| / s``:
   with L-BFGS-B (in variables whitened by the Gauss-Newton matrix, so the year-long problem is
   well scaled).
 
+Per-fix weights (issue 14): with ``fix_scale`` (N,), each fix's residual is divided by its own
+relative scale (its ``sigma_pos_m`` over the median one) before everything above, so ``s`` is the
+per-axis sigma of a median fix and a fix of twice the sigma counts a quarter as much. Without it
+(or all ones) the fit is the unweighted one, bit for bit.
+
 Continuation: the fit starts on the fixes within ``initial_window_s / 2`` of the reference epoch
 (at least ``min_window_fixes`` of them) and the window grows by ``growth`` until it covers the
 arc, each stage starting from the previous solution, so the along-track error extrapolated to
@@ -150,12 +155,15 @@ def _scaled_system(jac: np.ndarray, weight: np.ndarray) -> tuple[np.ndarray, np.
 
 
 def _irls_lm(propagator: Propagator, t_rel: np.ndarray, r_obs: np.ndarray, state: np.ndarray,
-             loss: str, settings: FitSettings, sigma_mode: str, final: bool = True) -> tuple[np.ndarray, float, int, bool]:
+             loss: str, settings: FitSettings, sigma_mode: str, final: bool = True,
+             fix_scale: np.ndarray | None = None) -> tuple[np.ndarray, float, int, bool]:
     """Levenberg-Marquardt on the IRLS-weighted residuals until no fix moves by ``tolerance_m``.
 
     ``sigma_mode``: ``"median"`` (robust, for Huber stages) or ``"inlier"`` (RMS inside the Tukey cut).
+    ``fix_scale`` (N,): relative noise scale of each fix (residuals are divided by it); None: ones.
     Returns the state, the per-axis sigma, the iterations and whether it converged.
     """
+    scale = np.ones(len(t_rel)) if fix_scale is None else np.asarray(fix_scale, float)
     c = {"huber": settings.huber_c, "tukey": settings.tukey_c, "trimmed": settings.outlier_threshold}[loss]
     lam = 1e-4
     # An integrated propagator gets the Jacobian with the positions at little extra cost.
@@ -163,7 +171,7 @@ def _irls_lm(propagator: Propagator, t_rel: np.ndarray, r_obs: np.ndarray, state
     sigma = settings.sigma_fix_m or 1.0
     r_model, jac = propagator.positions_and_jacobian(state, t_rel)
     for iteration in range(1, settings.max_iterations + 1):
-        norms = np.linalg.norm(r_model - r_obs, axis=1)
+        norms = np.linalg.norm(r_model - r_obs, axis=1) / scale
         if settings.sigma_fix_m is None:
             sigma = robust_sigma(norms) if sigma_mode == "median" else inlier_sigma(norms, sigma, c)
             if iteration == 1 and sigma_mode == "inlier":
@@ -173,8 +181,8 @@ def _irls_lm(propagator: Propagator, t_rel: np.ndarray, r_obs: np.ndarray, state
         if not np.any(weight > 0):
             return state, sigma, iteration, False
         cost = loss_value(norms / sigma, loss, c)
-        A, col = _scaled_system(jac, weight)
-        b = -(np.sqrt(weight)[:, None] * (r_model - r_obs)).ravel()
+        A, col = _scaled_system(jac, weight / scale ** 2)
+        b = -((np.sqrt(weight) / scale)[:, None] * (r_model - r_obs)).ravel()
         As = A / col
         accepted = False
         for _ in range(12):
@@ -187,7 +195,7 @@ def _irls_lm(propagator: Propagator, t_rel: np.ndarray, r_obs: np.ndarray, state
                 r_trial, jac_trial = propagator.positions_and_jacobian(trial, t_rel)
             else:
                 r_trial = propagator.propagate(trial, t_rel)[0]
-            trial_cost = loss_value(np.linalg.norm(r_trial - r_obs, axis=1) / sigma, loss, c)
+            trial_cost = loss_value(np.linalg.norm(r_trial - r_obs, axis=1) / scale / sigma, loss, c)
             if np.isfinite(trial_cost) and trial_cost <= cost:
                 accepted = True
                 break
@@ -208,10 +216,11 @@ def _irls_lm(propagator: Propagator, t_rel: np.ndarray, r_obs: np.ndarray, state
 
 
 def _mean_distance(propagator: Propagator, t_rel: np.ndarray, r_obs: np.ndarray, state: np.ndarray,
-                   settings: FitSettings) -> tuple[np.ndarray, int, bool]:
-    """The paper's eq. 10, ``(1/M) sum |p(x; t_k) - r_k|``, by L-BFGS-B in whitened variables."""
+                   settings: FitSettings, fix_scale: np.ndarray | None = None) -> tuple[np.ndarray, int, bool]:
+    """The paper's eq. 10, ``(1/M) sum |p(x; t_k) - r_k| / scale_k``, by L-BFGS-B in whitened variables."""
+    scale = np.ones(len(t_rel)) if fix_scale is None else np.asarray(fix_scale, float)
     _, jac = propagator.positions_and_jacobian(state, t_rel)
-    A = jac.reshape(-1, 6)
+    A = (jac / scale[:, None, None]).reshape(-1, 6)
     col = np.linalg.norm(A, axis=0)
     _, s, vt = np.linalg.svd(A / col, full_matrices=False)
     # x = x0 + T z with T = diag(1/col) V diag(1/s): unit curvature in every direction of z.
@@ -223,8 +232,9 @@ def _mean_distance(propagator: Propagator, t_rel: np.ndarray, r_obs: np.ndarray,
         r_model, J = propagator.positions_and_jacobian(x, t_rel)
         e = r_model - r_obs
         d = np.linalg.norm(e, axis=1)
-        unit = e / np.maximum(d, 1e-12)[:, None]
+        unit = e / np.maximum(d, 1e-12)[:, None] / scale[:, None]
         grad_x = np.einsum("ki,kij->j", unit, J) / M
+        d = d / scale
         return float(d.mean()), T.T @ grad_x
 
     result = minimize(objective, np.zeros(6), jac=True, method="L-BFGS-B",
@@ -249,12 +259,19 @@ def covariance_from_fit(jac: np.ndarray, weight: np.ndarray, sigma_m: float) -> 
 
 
 def fit_arc(propagator: Propagator, t_s: np.ndarray, r_obs: np.ndarray, reference_s: float,
-            initial_state: np.ndarray, settings: FitSettings = FitSettings()) -> ArcFit:
+            initial_state: np.ndarray, settings: FitSettings = FitSettings(),
+            fix_scale: np.ndarray | None = None) -> ArcFit:
     """Fit one orbit to inertial fixes ``r_obs`` (N, 3) m at ``t_s`` (N,) s, with continuation.
 
     ``initial_state`` (6,) is the inertial state at ``reference_s`` (from ``stella.od.gibbs``).
-    Returns an :class:`ArcFit` (falsy when a stage did not converge).
+    ``fix_scale`` (N,): relative noise of each fix (1 = a fix of sigma ``sigma_fix_m``); its
+    residual is divided by it (weight ``1 / scale^2``). None: all ones (the unweighted fit).
+    Returns an :class:`ArcFit` (falsy when a stage did not converge); its ``sigma_fix_m`` is the
+    per-axis sigma of a fix of scale 1 and ``is_outlier`` compares ``|e_k| / scale_k`` with it.
     """
+    scale = np.ones(len(t_s)) if fix_scale is None else np.asarray(fix_scale, float).reshape(-1)
+    if scale.shape != (len(t_s),) or not np.all(scale > 0):
+        raise ValueError(f"fix_scale must be {len(t_s)} positive values")
     t_rel = np.asarray(t_s, float) - reference_s
     r_obs = np.asarray(r_obs, float)
     state = np.asarray(initial_state, float).copy()
@@ -269,21 +286,22 @@ def fit_arc(propagator: Propagator, t_s: np.ndarray, r_obs: np.ndarray, referenc
         last = bool(half >= distance.max())
         sel = distance <= half
         if settings.loss == "mean-distance":
-            state, iterations, ok = _mean_distance(propagator, t_rel[sel], r_obs[sel], state, settings)
+            state, iterations, ok = _mean_distance(propagator, t_rel[sel], r_obs[sel], state, settings, scale[sel])
         else:
             state, sigma, iterations, ok = _irls_lm(propagator, t_rel[sel], r_obs[sel], state, "huber",
-                                                     settings, "median", final=last and settings.loss == "huber")
+                                                     settings, "median", final=last and settings.loss == "huber",
+                                                     fix_scale=scale[sel])
             if last and settings.loss == "tukey":
                 state, sigma, more, ok = _irls_lm(propagator, t_rel[sel], r_obs[sel], state, "tukey",
-                                                   settings, "inlier", final=False)
+                                                   settings, "inlier", final=False, fix_scale=scale[sel])
                 iterations += more
                 if ok:
                     state, sigma, more, ok = _irls_lm(propagator, t_rel[sel], r_obs[sel], state, "trimmed",
-                                                       settings, "inlier")
+                                                       settings, "inlier", fix_scale=scale[sel])
                     iterations += more
         total_iterations += iterations
         converged = converged and ok
-        norms = np.linalg.norm(propagator.propagate(state, t_rel[sel])[0] - r_obs[sel], axis=1)
+        norms = np.linalg.norm(propagator.propagate(state, t_rel[sel])[0] - r_obs[sel], axis=1) / scale[sel]
         if settings.loss == "mean-distance" and settings.sigma_fix_m is None:
             sigma = max(inlier_sigma(norms, robust_sigma(norms), settings.outlier_threshold), settings.min_sigma_m)
         inside = norms < settings.outlier_threshold * sigma
@@ -294,14 +312,14 @@ def fit_arc(propagator: Propagator, t_s: np.ndarray, r_obs: np.ndarray, referenc
         half *= settings.growth
     r_model, jac = propagator.positions_and_jacobian(state, t_rel)
     norms = np.linalg.norm(r_model - r_obs, axis=1)
-    u = norms / sigma
+    u = norms / scale / sigma
     if settings.loss == "tukey":
         weight = loss_weights(u, "trimmed", settings.outlier_threshold)
     elif settings.loss == "huber":
         weight = loss_weights(u, "huber", settings.huber_c)
     else:
         weight = (u < settings.outlier_threshold).astype(float)
-    covariance = covariance_from_fit(jac, weight, sigma)
+    covariance = covariance_from_fit(jac / scale[:, None, None], weight, sigma)
     return ArcFit(state=state, reference_s=float(reference_s), covariance=covariance, sigma_fix_m=float(sigma),
                   residual_m=norms, weight=weight, is_outlier=u > settings.outlier_threshold,
                   converged=converged, iterations=total_iterations, stages=tuple(stages), loss=settings.loss)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 
-def gate_fixes(residual_m: np.ndarray, position_covariance_m2: np.ndarray, sigma_fix_m: float,
+def gate_fixes(residual_m: np.ndarray, position_covariance_m2: np.ndarray, sigma_fix_m: float | np.ndarray,
                k: float = 4.0) -> tuple[np.ndarray, np.ndarray]:
     """Mahalanobis distance (N,) of each fix from the OD prediction and the keep mask (N,) bool.
 
@@ -21,13 +21,14 @@ def gate_fixes(residual_m: np.ndarray, position_covariance_m2: np.ndarray, sigma
     residual_m : (N, 3) fix minus OD prediction, any frame (the distance is rotation invariant
         as long as the covariance is in the same frame).
     position_covariance_m2 : (N, 3, 3) OD position covariance at the fix epochs.
-    sigma_fix_m : per-axis 1-sigma noise of a good fix.
+    sigma_fix_m : per-axis 1-sigma noise of a good fix: one value, or (N,) one per fix.
     k : gate in sigmas.
     """
     if not k > 0:
         raise ValueError(f"gate k must be positive, got {k!r}")
     residual = np.asarray(residual_m, float)
-    S = np.asarray(position_covariance_m2, float) + sigma_fix_m ** 2 * np.eye(3)
+    sigma = np.asarray(sigma_fix_m, float)
+    S = np.asarray(position_covariance_m2, float) + (sigma[..., None, None] ** 2) * np.eye(3)
     d2 = np.einsum("ni,ni->n", residual, np.linalg.solve(S, residual[..., None])[..., 0])
     distance = np.sqrt(np.maximum(d2, 0.0))
     return distance, distance <= k

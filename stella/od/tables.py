@@ -2,7 +2,8 @@
 
 Inputs (CONVENTIONS.md): an estimates table (``image_id, method, status, x_m, y_m, z_m, qw..qz,
 n_matches, n_inliers, runtime_s``), of which the rows of one method with ``status == "ok"`` are
-the fixes; an epochs table with ``image_id`` and ``et_s`` (any extra column is ignored: true
+the fixes (weighted by an optional ``sigma_pos_m`` column, see ``stella.od.api.fix_scales``); an
+epochs table with ``image_id`` and ``et_s`` (any extra column is ignored: true
 positions are never read). Output: the estimates columns plus ``sigma_pos_m, et_s,
 fix_residual_m, is_outlier, gate_distance``, with method ``od`` for every epoch and
 ``core-od-gated`` for every row of the input method; a JSON sidecar (manifest + fitted orbits).
@@ -47,6 +48,13 @@ class ODInputs:
     @property
     def fix_et_s(self) -> np.ndarray:
         return self.et_s[self.row_epoch_index[self.is_fix]]
+
+    @property
+    def fix_sigma_m(self) -> np.ndarray | None:
+        """(N,) ``sigma_pos_m`` of the fixes where the estimates carry that column, else None."""
+        if "sigma_pos_m" not in self.rows:
+            return None
+        return self.rows["sigma_pos_m"][self.is_fix]
 
 
 def _column(table: pa.Table, name: str, path: Path, kind: str) -> np.ndarray:
@@ -99,6 +107,8 @@ def read_od_inputs(estimates_path: str | Path, epochs_path: str | Path, method: 
     for name in ESTIMATE_COLUMNS:
         kind = "int" if name in ("image_id",) else "str" if name in ("method", "status") else "float"
         rows[name] = _column(table, name, estimates_path, kind)[mine]
+    if "sigma_pos_m" in table.column_names:  # per-fix uncertainty of stella locate (issue 14): weights
+        rows["sigma_pos_m"] = _column(table, "sigma_pos_m", estimates_path, "float")[mine]
     ids = rows["image_id"]
     pos = np.searchsorted(image_id[order], ids)
     pos = np.clip(pos, 0, image_id.size - 1)
@@ -160,7 +170,7 @@ def build_od_table(inputs: ODInputs, od: OrbitDetermination) -> pa.Table:
     keep[fix_rows] = od.fix_gate_keep
     status[inputs.is_fix & ~keep] = GATED_REJECTED
     row_sigma = np.full(M, np.nan)
-    row_sigma[fix_rows] = np.sqrt(3.0) * np.array([od.arcs[max(w, 0)].sigma_fix_m for w in window[epoch_of_fix]])
+    row_sigma[fix_rows] = np.sqrt(3.0) * od.fix_sigma_m
     row_residual = np.full(M, np.nan)
     row_residual[fix_rows] = od.fix_residual_m
     row_outlier = np.zeros(M, bool)
@@ -247,7 +257,7 @@ def run_od_files(estimates_path: str | Path, epochs_path: str | Path, out_path: 
         mu = float(mu_m3_s2) if mu_m3_s2 is not None else frames.moon_gm_m3_s2
         try:
             od = determine_orbit(inputs.fix_et_s, inputs.fix_positions_moon, inputs.et_s, mu, config,
-                                 inertial_from_moon=frames.inertial_from_moon)
+                                 inertial_from_moon=frames.inertial_from_moon, fix_sigma_m=inputs.fix_sigma_m)
         except ValueError as exc:  # the fixes cannot be fitted: a property of the input data
             raise InputError(f"{estimates_path}: method '{method}': {exc}") from None
         summary = orbit_summary(inputs, od)
