@@ -198,8 +198,11 @@ _ESTIMATE_COLUMNS = (_i("image_id"), Column("method", "string"), Column("status"
                      *(dataclasses.replace(c, nan=True) for c in (*_POSITION, *_QUATERNION)),
                      _i("n_matches", low=0, required=False), _i("n_inliers", low=0, required=False),
                      _f("runtime_s", low=0.0, nan=True, required=False))
+#: Per-pose 1-sigma uncertainties of the MAP PnC (issue 14): optional, NaN where no pose.
+_ESTIMATE_SIGMAS = (_f("sigma_pos_m", low=0.0, nan=True, required=False),
+                    _f("sigma_att_deg", low=0.0, nan=True, required=False))
 
-ESTIMATES = TableSchema("estimates", "estimates.parquet", _ESTIMATE_COLUMNS, unique=("image_id", "method"),
+ESTIMATES = TableSchema("estimates", "estimates.parquet", (*_ESTIMATE_COLUMNS, *_ESTIMATE_SIGMAS), unique=("image_id", "method"),
                         checks=_ok_has_position())
 
 MATCHES = TableSchema(

@@ -2,7 +2,8 @@
 
 Inputs (CONVENTIONS.md): an estimates table (``image_id, method, status, x_m, y_m, z_m, qw..qz,
 n_matches, n_inliers, runtime_s``), of which the rows of one method with ``status == "ok"`` are
-the fixes; an epochs table with ``image_id`` and ``et_s`` (any extra column is ignored: true
+the fixes (weighted by an optional ``sigma_pos_m`` column, see ``stella.od.api.fix_scales``); an
+epochs table with ``image_id`` and ``et_s`` (any extra column is ignored: true
 positions are never read). Output: the estimates columns plus ``sigma_pos_m, et_s,
 fix_residual_m, is_outlier, gate_distance``, with method ``od`` for every epoch and
 ``core-od-gated`` for every row of the input method; a JSON sidecar (manifest + fitted orbits).
@@ -24,7 +25,8 @@ from stella.io.readers import read_estimates
 from stella.io.schema import ESTIMATES
 from stella.od.api import ODConfig, OrbitDetermination
 
-ESTIMATE_COLUMNS = ESTIMATES.names
+# The pose columns the OD copies (the optional per-pose sigmas are its inputs, not copied).
+ESTIMATE_COLUMNS = tuple(n for n in ESTIMATES.names if n not in ("sigma_pos_m", "sigma_att_deg"))
 OD_METHOD = "od"
 GATED_METHOD = "core-od-gated"
 GATED_REJECTED = "od-rejected"
@@ -48,6 +50,13 @@ class ODInputs:
     @property
     def fix_et_s(self) -> np.ndarray:
         return self.et_s[self.row_epoch_index[self.is_fix]]
+
+    @property
+    def fix_sigma_m(self) -> np.ndarray | None:
+        """(N,) ``sigma_pos_m`` of the fixes where the estimates carry that column, else None."""
+        if "sigma_pos_m" not in self.rows:
+            return None
+        return self.rows["sigma_pos_m"][self.is_fix]
 
 
 def _column(table: pa.Table, name: str, path: Path, kind: str) -> np.ndarray:
@@ -100,6 +109,8 @@ def read_od_inputs(estimates_path: str | Path, epochs_path: str | Path, method: 
         present = ", ".join(sorted({str(m) for m in methods})) or "none"
         raise InputError(describe_input(estimates_path, "method", method, f"no rows with this method (present: {present})"))
     rows: dict[str, np.ndarray] = {name: columns[name][mine] for name in ESTIMATE_COLUMNS}
+    if "sigma_pos_m" in columns:  # per-fix uncertainty of stella locate (issue 14): weights
+        rows["sigma_pos_m"] = np.asarray(columns["sigma_pos_m"], dtype=float)[mine]
     ids = rows["image_id"]
     pos = np.searchsorted(image_id[order], ids)
     pos = np.clip(pos, 0, image_id.size - 1)
@@ -161,7 +172,7 @@ def build_od_table(inputs: ODInputs, od: OrbitDetermination) -> pa.Table:
     keep[fix_rows] = od.fix_gate_keep
     status[inputs.is_fix & ~keep] = GATED_REJECTED
     row_sigma = np.full(M, np.nan)
-    row_sigma[fix_rows] = np.sqrt(3.0) * np.array([od.arcs[max(w, 0)].sigma_fix_m for w in window[epoch_of_fix]])
+    row_sigma[fix_rows] = np.sqrt(3.0) * od.fix_sigma_m
     row_residual = np.full(M, np.nan)
     row_residual[fix_rows] = od.fix_residual_m
     row_outlier = np.zeros(M, bool)
@@ -248,7 +259,7 @@ def run_od_files(estimates_path: str | Path, epochs_path: str | Path, out_path: 
         mu = float(mu_m3_s2) if mu_m3_s2 is not None else frames.moon_gm_m3_s2
         try:
             od = determine_orbit(inputs.fix_et_s, inputs.fix_positions_moon, inputs.et_s, mu, config,
-                                 inertial_from_moon=frames.inertial_from_moon)
+                                 inertial_from_moon=frames.inertial_from_moon, fix_sigma_m=inputs.fix_sigma_m)
         except ValueError as exc:  # the fixes cannot be fitted: a property of the input data
             raise InputError(f"{estimates_path}: method '{method}': {exc}") from None
         summary = orbit_summary(inputs, od)
