@@ -176,7 +176,8 @@ def make_split(image_ids: np.ndarray, config: SplitConfig, seed: int) -> dict[st
     return {name: sorted(int(i) for i in ids[rows]) for name, rows in parts.items()}
 
 
-def _orbit_poses(config: DatasetConfig, out: Path, progress: bool) -> tuple[pa.Table, Camera, dict[str, Any]]:
+def orbit_poses(config: DatasetConfig, out: Path, progress: bool) -> tuple[pa.Table, Camera, dict[str, Any]]:
+    """The poses and camera of an orbit dataset: `datagen orbit` run once into `out/orbit` (reused)."""
     from datagen.config import load_orbit_config
     from datagen.orbit import run_orbit
 
@@ -242,7 +243,7 @@ def build_dataset(config: DatasetConfig, out_dir: str | Path, workers: int = 1, 
     t0 = time.perf_counter()
     pose_info: dict[str, Any] = {"source": config.poses.source}
     if config.poses.source == "orbit":
-        table, camera, extra = _orbit_poses(config, out, progress)
+        table, camera, extra = orbit_poses(config, out, progress)
         pose_info.update(extra)
     else:
         count = config.poses.count if config.limit is None else min(config.poses.count, config.limit)

@@ -83,6 +83,9 @@ class MaskConfig:
     rim_points: int = 64
     #: Extra angle around the image's half-diagonal field of view for the candidate cone, degrees.
     view_cone_margin_deg: float = 5.0
+    #: Also rasterise COCO RLE masks into ``annotations.json`` (false: ``gt_ellipses.parquet``
+    #: only, for the geometry-only evaluation of many poses without images).
+    coco_masks: bool = True
 
     def validate(self) -> None:
         checks = [
@@ -352,6 +355,8 @@ def _mask_item(item: tuple[int, np.ndarray, np.ndarray]) -> tuple[int, str | Non
         if problem is not None:
             return image_id, problem, None
     truth = image_ground_truth(_WORKER["catalogue"], position, R, camera, _WORKER["config"], _WORKER["terrain"])
+    if not _WORKER["config"].coco_masks:
+        return image_id, None, ([], np.ones(truth.crater_id.shape[0], dtype=bool), truth)
     anns, kept = coco_annotations_for_image(image_id, truth.crater_id, truth.ellipses, camera, first_annotation_id=1)
     return image_id, None, (anns, kept, truth)
 
@@ -430,7 +435,8 @@ def write_ground_truth(out_dir: str | Path, poses: PoseSet, camera: Camera, cata
                      "ellipse_convention": "x_px, y_px: centre (pixel centres at integers); a_px >= b_px: "
                                            "semi-axes; theta_rad in [0, pi) from +x towards +y"},
             "licenses": [], "images": images, "annotations": annotations, "categories": [COCO_CATEGORY]}
-    atomic_write_json(out / "annotations.json", coco)
+    if config.coco_masks:
+        atomic_write_json(out / "annotations.json", coco)
     return MaskResult(n_images=len(images), n_annotations=len(annotations), skipped_images=skipped,
                       rejected=rejected, runtime_s=time.perf_counter() - started)
 

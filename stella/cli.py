@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+from typing import List, Optional
 
 import typer
 
@@ -97,6 +97,49 @@ def detect_command(
     typer.echo(f"detect: {result.n_detections} craters in {result.n_images} images "
                f"({result.n_detections / max(result.n_images, 1):.1f} per image) at threshold {result.threshold:.2f}, "
                f"{result.seconds_per_image:.2f} s per image -> {result.out}")
+
+
+@app.command("evaluate")
+def evaluate_command(
+    detector: str = typer.Option(..., "--detector", help="A train cda checkpoint (e.g. checkpoints/cda_cpu.pt), "
+                                                         "or 'simulated' (the paper's geometry-only setting)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Run folder: every stage's output, report.md, report.html."),
+    dataset: Optional[Path] = typer.Option(None, "--dataset", "-d", help="A dataset folder (datagen dataset)."),
+    orbit_days: Optional[float] = typer.Option(None, "--orbit-days", help="Instead of --dataset: the first N days "
+                                               "of the CRESENT-365 orbit, built in OUT/dataset (rendered for a "
+                                               "checkpoint, ground truth only for 'simulated')."),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML with EvaluateConfig fields "
+                                                                       "(configs/evaluate.yaml)."),
+    overrides: Optional[List[str]] = typer.Option(None, "--set", help="Override a config value, "
+                                                                      "e.g. --set od.gate_k=3"),
+    catalogue: Optional[Path] = typer.Option(None, "--catalogue", help="Catalogue (default: the dataset's)."),
+    workers: int = typer.Option(1, "--workers", help="Worker processes for rendering, detection and location."),
+    executor: str = typer.Option("process", "--executor", help="process (a local process pool) or ray."),
+    ray_address: Optional[str] = typer.Option(None, "--ray-address", help="Ray cluster to join "
+                                                                          "(default $RAY_ADDRESS, else a local one)."),
+    device: str = typer.Option("cpu", "--device", help="cpu or cuda (detection)."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show progress bars."),
+) -> None:
+    """A detector judged end to end: detect -> priors -> locate -> OD -> metrics -> report."""
+    from stella.errors import InputError
+    from stella.evaluate import evaluate, load_evaluate_config
+    from stella.report import format_pose_table
+
+    if device not in ("cpu", "cuda"):
+        raise InputError(f"--device, value {device!r}: expected cpu or cuda")
+    resolved = load_evaluate_config(config, overrides or ())
+    result = evaluate(out, detector, resolved, dataset_dir=dataset, orbit_days=orbit_days, catalogue=catalogue,
+                      workers=workers, executor=executor, ray_address=ray_address, device=device,
+                      progress=progress, echo=typer.echo)
+    cda = result.run_dir / "cda_metrics.json"
+    if detector != "simulated" and cda.is_file():
+        from stella.io import read_json
+        from training.evaluation import format_table3
+
+        typer.echo(format_table3(read_json(cda)))
+    typer.echo(format_pose_table(result.metrics))
+    typer.echo(f"report: {result.report_html} (and {result.report_md.name}); stages run: "
+               f"{', '.join(result.stages_run) or 'none (all up to date)'}")
 
 
 from stella.cli_locate import register as _register_locate  # noqa: E402

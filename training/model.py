@@ -4,8 +4,8 @@ torchvision's stock ``mobilenet_backbone(fpn=True)`` returns two stride-32 maps 
 from 32 px, blind to the 4-20 px craters that make up most of an image's ground truth. Here the
 FPN taps MobileNetV2 after each stride-2 stage (feature blocks 2, 4, 7, 14: strides 4, 8, 16,
 32, with 24, 32, 64 and 160 channels) and adds a max-pooled stride-64 level for the RPN, with
-one anchor size per level from 8 px. Images are not resized (``min_size``/``max_size`` follow
-each batch, so a 1024 px image stays 1024 px). The heads are slimmer than torchvision's
+one anchor size per level from 8 px. Images are never resized (:class:`KeepSizeTransform`: a
+1024 px image stays 1024 px and a 256 px crop stays 256 px). The heads are slimmer than torchvision's
 ResNet-50 defaults (``ModelConfig``) so that a 1024 x 1024 image runs in about a second on one
 CPU core and the checkpoint stays small.
 """
@@ -24,6 +24,7 @@ from torchvision.models.detection.anchor_utils import AnchorGenerator
 from torchvision.models.detection.backbone_utils import BackboneWithFPN
 from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHead
 from torchvision.models.detection.mask_rcnn import MaskRCNNHeads, MaskRCNNPredictor
+from torchvision.models.detection.transform import GeneralizedRCNNTransform
 from torchvision.ops import MultiScaleRoIAlign
 from torchvision.ops import misc as misc_ops
 from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
@@ -85,6 +86,18 @@ def build_backbone(config: ModelConfig, load_imagenet: bool = True) -> BackboneW
                            out_channels=config.fpn_channels, extra_blocks=LastLevelMaxPool())
 
 
+class KeepSizeTransform(GeneralizedRCNNTransform):
+    """torchvision's detection transform without its resize: images (and targets) keep their size.
+
+    The stock transform rescales every image so that its short side is ``min_size``; a model
+    that validated on 1024 px images would then blow 256 px training crops up to 1024 px.
+    Normalisation and batching are unchanged.
+    """
+
+    def resize(self, image, target=None):
+        return image, target
+
+
 def build_model(config: ModelConfig, image_size_px: int = 1024, load_imagenet: bool = True) -> MaskRCNN:
     """The crater Mask R-CNN. Images are never resized: ``image_size_px`` only sets the
     transform's nominal size, and :func:`set_image_size` follows each batch.
@@ -113,15 +126,13 @@ def build_model(config: ModelConfig, image_size_px: int = 1024, load_imagenet: b
         mask_roi_pool=mask_pool, mask_head=MaskRCNNHeads(channels, mask_layers, 1),
         mask_predictor=MaskRCNNPredictor(mask_layers[-1], mask_layers[-1], NUM_CLASSES),
     )
+    model.transform = KeepSizeTransform(image_size_px, image_size_px, list(IMAGE_MEAN), list(IMAGE_STD))
     return model
 
 
 def set_image_size(model: MaskRCNN, height_px: int, width_px: int) -> None:
-    """Make the model's transform keep images of this size as they are (no resize).
-
-    ``GeneralizedRCNNTransform`` scales by ``min(min_size / short side, max_size / long side)``;
-    with both set to the image's own sides the factor is exactly 1.
-    """
+    """Record the nominal image size on the transform (informative: :class:`KeepSizeTransform`
+    never resizes, whatever the size)."""
     model.transform.min_size = (int(min(height_px, width_px)),)
     model.transform.max_size = int(max(height_px, width_px))
 

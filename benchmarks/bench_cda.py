@@ -1,0 +1,108 @@
+"""Benchmark of a crater-detector checkpoint (issue: ``train cda``), beside the paper's Table 3.
+
+Two test sets the detector never trained on, rendered here (cached in ``--out-dir``):
+
+* ``cresent_plus_test``: CRESENT+-like poses (``configs/cresent_plus.yaml``) from another pose
+  seed, over another synthetic Moon (another catalogue seed);
+* ``cresent365_test``: the first kept poses of the CRESENT-365 orbit (Sun up to 90 deg from the
+  zenith at the boresight), over the embedded world.
+
+For each: precision, recall, F1, detections and true positives per image at the checkpoint's
+threshold (one-to-one matching at mask IoU > 0.5), F1 by solar-angle bin, CPU inference time
+per image on one core, and what its detections give ``stella locate`` (images posed, median
+position error), through ``stella evaluate``. Prints a table and writes JSON.
+
+    python benchmarks/bench_cda.py --checkpoint checkpoints/cda_cpu.pt --images 40
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def build(name: str, out_dir: Path, images: int, workers: int) -> Path:
+    from datagen.dataset import build_dataset, load_dataset_config
+
+    folder = out_dir / name
+    if (folder / "manifest.json").is_file() and (folder / "annotations.json").is_file():
+        return folder
+    if name == "cresent_plus_test":
+        config_path = ROOT / "configs" / "cresent_plus.yaml"
+        overrides = ["seed=7", "catalogue.synthetic.seed=1", f"limit={images}"]
+    else:
+        config_path = ROOT / "configs" / "cresent365_dataset.yaml"
+        overrides = [f"limit={images}"]
+    config = load_dataset_config(config_path, overrides)
+    build_dataset(config, folder, workers=workers, config_path=config_path)
+    return folder
+
+
+def run(checkpoint: Path, out_dir: Path, images: int, workers: int) -> dict:
+    import torch
+
+    from stella.evaluate import evaluate, load_evaluate_config
+    from stella.io import read_json
+    from training.evaluation import PAPER_TABLE3
+
+    torch.set_num_threads(1)
+    results = {"checkpoint": str(checkpoint), "images_per_set": images, "sets": {}}
+    for name, paper in (("cresent_plus_test", "CRESENT+"), ("cresent365_test", "CRESENT-365")):
+        folder = build(name, out_dir, images, workers)
+        started = time.perf_counter()
+        config = load_evaluate_config(None, [])
+        run_dir = out_dir / f"eval_{name}"
+        evaluation = evaluate(run_dir, str(checkpoint), config, dataset_dir=folder, workers=workers, progress=True,
+                              echo=print)
+        cda = read_json(run_dir / "cda_metrics.json")
+        core = evaluation.metrics["core"]
+        results["sets"][name] = {
+            "dataset": str(folder), "paper_table3": PAPER_TABLE3[paper], "table3": cda["table3"],
+            "threshold": cda["threshold"], "by_solar_angle": cda["by_solar_angle"],
+            "recall_by_size": cda["recall_by_size"], "ellipse_quality": cda.get("ellipse_quality"),
+            "inference_s_per_image_1_thread": cda["seconds_per_image"],
+            "posed_fraction": core["fraction_with_pose"], "images": core["images"],
+            "position_error_median_m": core["position_error_m"]["median"],
+            "position_error_mean_m": core["position_error_m"]["mean"],
+            "od_mean_m": evaluation.metrics.get("od", {}).get("position_error_m", {}).get("mean"),
+            "wall_s": time.perf_counter() - started,
+        }
+    return results
+
+
+def print_table(results: dict) -> None:
+    print(f"{'set':<20} {'P':>6} {'R':>6} {'F1':>6} {'det/img':>8} {'TP/img':>7} {'thr':>5} {'s/img':>6} "
+          f"{'posed %':>8} {'pos med m':>10}")
+    for name, r in results["sets"].items():
+        t, p = r["table3"], r["paper_table3"]
+        print(f"{name:<20} {t['precision']:6.3f} {t['recall']:6.3f} {t['f1']:6.3f} {t['detections_per_image']:8.2f} "
+              f"{t['true_positives_per_image']:7.2f} {r['threshold']:5.2f} {r['inference_s_per_image_1_thread']:6.2f} "
+              f"{100 * r['posed_fraction']:8.1f} {r['position_error_median_m'] or float('nan'):10.1f}")
+        print(f"{'  paper':<20} {p['precision']:6.3f} {p['recall']:6.3f} {p['f1']:6.3f} "
+              f"{p['detections_per_image']:8.2f} {p['true_positives_per_image']:7.2f}")
+        bins = ", ".join(f"{b['solar_angle_deg'][0]:.0f}-{b['solar_angle_deg'][1]:.0f} deg: F1 {b['f1']:.2f} "
+                         f"({b['images']} img)" for b in r["by_solar_angle"])
+        print(f"  F1 by solar angle: {bins}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--checkpoint", type=Path, default=ROOT / "checkpoints" / "cda_cpu.pt")
+    parser.add_argument("--images", type=int, default=40, help="images per test set")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--out-dir", type=Path, default=Path("/tmp/bench_cda"))
+    parser.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "cda.json")
+    args = parser.parse_args()
+    results = run(args.checkpoint, args.out_dir, args.images, args.workers)
+    print_table(results)
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(results, indent=2) + "\n")
+    print(f"wrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()

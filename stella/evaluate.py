@@ -1,0 +1,395 @@
+"""``stella evaluate``: a crater detector judged end to end on a dataset, as the paper does.
+
+Stages, each writing into the run folder with its manifest (CONVENTIONS.md):
+
+1. ``dataset`` (only with ``orbit_days``): the first days of the CRESENT-365 orbit, rendered with
+   ground truth (checkpoint detector) or ground truth only (simulated detector);
+2. ``detect``: the checkpoint's Mask R-CNN -> ellipses (``detections.parquet``) and its CDA
+   metrics (``cda_metrics.json``, the paper's Table 3), or the paper's geometry-only setting:
+   ground truth with noise, spurious and missed detections;
+3. ``priors``: the true poses perturbed within 11 km / 0.02 deg (``priors.parquet``);
+4. ``locate``: STELLA-core, with ``core-X`` rows for every X of ``min_inliers``;
+5. ``od``: STELLA-OD from the fixes of ``od_method``, propagated to every epoch;
+6. ``metrics``: ``metrics.json`` (per method: counts, mean/median/std/rms of each error);
+7. ``report``: ``report.md`` and a self-contained ``report.html`` with the tables and plots.
+
+A stage is skipped when ``stages.json`` records the same key (hashes of its input files and its
+settings) and its outputs exist, so a killed evaluation restarts where it stopped and a second
+run with another OD setting redoes only the OD and what follows it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Literal, Sequence
+
+import numpy as np
+
+from stella.config import load_config, to_mapping
+from stella.errors import ConfigError, InputError
+from stella.io import atomic_write_json, read_json, sha256_file
+from stella.io.dataset import Dataset
+from stella.locate import LocateConfig
+from stella.od.api import ODConfig
+
+SIMULATED = "simulated"
+REPO_CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+STAGES_FILE = "stages.json"
+
+
+@dataclass(frozen=True)
+class SimulatedDetections:
+    """The paper's geometry-only setting: ground truth with noise, spurious and missed craters."""
+
+    noise_px: float = 1.0
+    outlier_fraction: float = 0.2
+    miss_fraction: float = 0.2
+    seed: int = 0
+
+    def validate(self) -> None:
+        if not self.noise_px >= 0:
+            raise ConfigError(f"config: field 'simulated.noise_px' value {self.noise_px!r}: must be >= 0")
+        for name in ("outlier_fraction", "miss_fraction"):
+            if not 0 <= getattr(self, name) < 0.95:
+                raise ConfigError(f"config: field 'simulated.{name}' value {getattr(self, name)!r}: must lie in [0, 0.95)")
+        if self.seed < 0:
+            raise ConfigError(f"config: field 'simulated.seed' value {self.seed!r}: must be >= 0")
+
+
+@dataclass(frozen=True)
+class PriorSettings:
+    """Prior poses: each true pose perturbed uniformly within these bounds (the paper's 11 km / 0.02 deg)."""
+
+    sigma_pos_m: float = 11000.0
+    sigma_att_deg: float = 0.02
+    seed: int = 0
+
+    def validate(self) -> None:
+        if not (self.sigma_pos_m >= 0 and self.sigma_att_deg >= 0):
+            raise ConfigError("config: fields 'priors.sigma_pos_m/sigma_att_deg': must be >= 0")
+        if self.seed < 0:
+            raise ConfigError(f"config: field 'priors.seed' value {self.seed!r}: must be >= 0")
+
+
+@dataclass(frozen=True)
+class EvaluateConfig:
+    """Everything ``stella evaluate`` runs with (``configs/evaluate.yaml``)."""
+
+    simulated: SimulatedDetections = field(default_factory=SimulatedDetections)
+    priors: PriorSettings = field(default_factory=PriorSettings)
+    #: ``core-X`` rows for each X (the paper's safeguard; X = 3..10 gives the ablation plot).
+    min_inliers: tuple[int, ...] = (3, 4, 5, 6, 7, 8, 9, 10)
+    #: The estimates method whose fixes feed STELLA-OD (the paper: STELLA-core-6).
+    od_method: str = "core-6"
+    #: Detector confidence threshold (null: the checkpoint's best-F1 threshold).
+    detector_threshold: float | None = None
+    locate: LocateConfig = field(default_factory=LocateConfig)
+    od: ODConfig = field(default_factory=ODConfig)
+    #: STELLA-OD: ``auto`` runs it on orbit datasets only (random poses have no orbit to fit).
+    run_od: Literal["auto", "always", "never"] = "auto"
+    #: Images drawn in the report's worst-images panel.
+    worst_images: int = 4
+
+    def validate(self) -> None:
+        if any(x < 1 for x in self.min_inliers):
+            raise ConfigError(f"config: field 'min_inliers' value {list(self.min_inliers)}: each must be >= 1")
+        if self.detector_threshold is not None and not 0 <= self.detector_threshold <= 1:
+            raise ConfigError(f"config: field 'detector_threshold' value {self.detector_threshold!r}: must lie in [0, 1]")
+        valid = {"core"} | {f"core-{x}" for x in self.min_inliers}
+        if self.od_method not in valid:
+            raise ConfigError(f"config: field 'od_method' value {self.od_method!r}: must be one of "
+                              f"{', '.join(sorted(valid))}")
+
+
+def load_evaluate_config(path: str | Path | None, overrides: Sequence[str] = ()) -> EvaluateConfig:
+    return load_config(EvaluateConfig, path, overrides)
+
+
+# -- stage bookkeeping -----------------------------------------------------------------------------
+
+def _hash_files(paths: dict[str, Path]) -> dict[str, str | None]:
+    return {name: (sha256_file(p) if Path(p).is_file() else None) for name, p in paths.items()}
+
+
+def stage_key(settings: Any, inputs: dict[str, Path]) -> str:
+    """Hash of a stage's settings and its input files' contents."""
+    text = json.dumps({"settings": settings, "inputs": _hash_files(inputs)}, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+@dataclass
+class StageLog:
+    """``stages.json`` of a run folder: each stage's key, outputs and wall time."""
+
+    path: Path
+    stages: dict[str, dict] = field(default_factory=dict)
+
+    @classmethod
+    def open(cls, run_dir: Path) -> "StageLog":
+        path = run_dir / STAGES_FILE
+        stages = read_json(path) if path.is_file() else {}
+        return cls(path, stages if isinstance(stages, dict) else {})
+
+    def run(self, name: str, key: str, outputs: Sequence[Path], work: Callable[[], Any],
+            echo: Callable[[str], None]) -> bool:
+        """Run ``work`` unless the stage is recorded with ``key`` and its outputs exist. True if it ran."""
+        record = self.stages.get(name)
+        if record and record.get("key") == key and all(Path(p).exists() for p in outputs):
+            echo(f"[{name}] up to date ({record.get('wall_s', 0):.1f} s when run), reused")
+            return False
+        echo(f"[{name}] running")
+        started = time.perf_counter()
+        work()
+        wall = time.perf_counter() - started
+        self.stages[name] = {"key": key, "outputs": [str(p) for p in outputs], "wall_s": wall,
+                             "finished_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+        atomic_write_json(self.path, self.stages)
+        echo(f"[{name}] done in {wall:.1f} s")
+        return True
+
+
+# -- the dataset stage -------------------------------------------------------------------------------
+
+def _orbit_dataset(run_dir: Path, days: float, rendered: bool, workers: int, executor: str,
+                   ray_address: str | None, progress: bool, log: StageLog, echo) -> Path:
+    """The first ``days`` of the CRESENT-365 orbit as a dataset folder under the run folder."""
+    from datagen.config import load_orbit_config
+    from datagen.dataset import build_dataset, load_dataset_config
+    from datagen.orbit import run_orbit
+
+    if not days > 0:
+        raise InputError(f"--orbit-days, value {days!r}: must be positive")
+    folder = run_dir / "dataset"
+    config_path = REPO_CONFIGS / "cresent365_dataset.yaml"
+    orbit_path = REPO_CONFIGS / "cresent365.yaml"
+    base = load_dataset_config(config_path)
+    key = stage_key({"days": days, "rendered": rendered, "config": to_mapping(base)},
+                    {"config": config_path, "orbit": orbit_path})
+    outputs = [folder / "poses.parquet", folder / "gt_ellipses.parquet", folder / "camera.json"]
+    if rendered:
+        outputs.append(folder / "annotations.json")
+
+    def work() -> None:
+        orbit_dir = folder / "orbit"
+        if not (orbit_dir / "manifest.json").is_file():
+            run_orbit(load_orbit_config(orbit_path), orbit_dir, config_path=orbit_path, progress=progress)
+        from stella.io.readers import read_poses
+
+        poses = read_poses(orbit_dir / "poses.parquet")
+        et = poses.table.column("et_s").to_numpy()
+        limit = int(np.count_nonzero(et < et[0] + days * 86400.0))
+        overrides = [f"limit={limit}"] + ([] if rendered else ["masks.coco_masks=false"])
+        config = load_dataset_config(config_path, overrides)
+        if rendered:
+            build_dataset(config, folder, workers=workers, executor=executor, ray_address=ray_address,
+                          progress=progress, config_path=config_path)
+        else:
+            _ground_truth_only(config, folder, workers, executor, ray_address, progress)
+
+    log.run("dataset", key, outputs, work, echo)
+    return folder
+
+
+def _ground_truth_only(config, folder: Path, workers: int, executor: str, ray_address: str | None,
+                       progress: bool) -> None:
+    """Poses, camera, catalogue and ``gt_ellipses.parquet`` of an orbit dataset, no images."""
+    from datagen.dataset import orbit_poses, make_split
+    from datagen.masks import read_catalogue_view, write_ground_truth
+    from datagen.terrain_sampling import load_terrain, synthetic_catalogue_path
+    from stella.io import atomic_write_bytes, atomic_write_table, build_manifest
+    from stella.io.readers import poses_from_table
+
+    catalogue_path = Path(config.catalogue.path) if config.catalogue.path else \
+        synthetic_catalogue_path(config.catalogue.synthetic, progress=progress)
+    local = folder / "catalogue.parquet"
+    if catalogue_path.resolve() != local.resolve():
+        atomic_write_bytes(local, catalogue_path.read_bytes())
+    table, camera, _ = orbit_poses(config, folder, progress)
+    if config.limit is not None and table.num_rows > config.limit:
+        table = table.slice(0, config.limit)
+    poses = poses_from_table(table, source="poses")
+    atomic_write_table(folder / "poses.parquet", table)
+    atomic_write_json(folder / "camera.json", camera.to_dict())
+    catalogue, _ = read_catalogue_view(local)
+    in_process = workers == 1 and executor == "process"
+    terrain = load_terrain(str(local)) if (config.masks.check_terrain_occlusion and in_process) else None
+    result = write_ground_truth(folder, poses, camera, catalogue, config.masks, terrain=terrain, images_dir=None,
+                                progress=progress, workers=workers, executor=executor, ray_address=ray_address,
+                                catalogue_path=local)
+    atomic_write_json(folder / "split.json", make_split(poses.image_id, config.split, config.seed))
+    atomic_write_json(folder / "manifest.json", build_manifest(
+        "stella evaluate (ground-truth-only dataset)", config=to_mapping(config),
+        counts={"images": len(poses), "ground_truth": result.n_annotations}, poses={"source": "orbit"},
+        catalogue={"path": str(local), "origin": str(catalogue_path)}, camera=camera.to_dict(),
+        ground_truth_rejections=result.rejected))
+
+
+def is_orbit_dataset(dataset: Dataset) -> bool:
+    """Whether the poses of a dataset are epochs of one orbit (``datagen orbit`` or an orbit dataset)."""
+    manifest = dataset.manifest
+    return (manifest.get("poses") or {}).get("source") == "orbit" or manifest.get("stage") == "datagen orbit"
+
+
+def dataset_catalogue(dataset: Dataset) -> Path:
+    """The catalogue of a dataset folder: its ``catalogue.parquet``, else the manifest's path."""
+    local = dataset.path("catalogue.parquet")
+    if local.is_file():
+        return local
+    path = (dataset.manifest.get("catalogue") or {}).get("path")
+    if path and Path(path).is_file():
+        return Path(path)
+    raise InputError(f"{dataset.root}: no catalogue.parquet and no catalogue path in manifest.json "
+                     "(pass --catalogue)")
+
+
+# -- the evaluation ------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class EvaluationRun:
+    """What :func:`evaluate` left in the run folder."""
+
+    run_dir: Path
+    metrics: dict
+    report_md: Path
+    report_html: Path
+    stages_run: list[str]
+
+
+def evaluate(run_dir: str | Path, detector: str, config: EvaluateConfig, dataset_dir: str | Path | None = None,
+             orbit_days: float | None = None, catalogue: str | Path | None = None, workers: int = 1,
+             executor: str = "process", ray_address: str | None = None, device: str = "cpu",
+             progress: bool = True, echo: Callable[[str], None] = print) -> EvaluationRun:
+    """Judge a detector end to end: detect -> priors -> locate -> OD -> metrics -> report.
+
+    Parameters
+    ----------
+    run_dir : the run folder (every stage's output, ``stages.json``, the report).
+    detector : a ``train cda`` checkpoint path, or ``"simulated"`` (the geometry-only setting).
+    config : the resolved :class:`EvaluateConfig`.
+    dataset_dir : a dataset folder (poses, camera, ground truth; images for a checkpoint).
+    orbit_days : instead of ``dataset_dir``, build the first days of the CRESENT-365 orbit in
+        ``run_dir/dataset`` (rendered for a checkpoint, ground truth only for ``simulated``).
+    catalogue : the catalogue (default: the dataset's).
+    workers, executor, ray_address : :func:`stella.io.runner.run_items` for rendering, detection
+        and location.
+    """
+    from stella.datasets import make_dataset_priors, simulate_dataset_detections
+    from stella.locate import locate_files
+    from stella.od.tables import run_od_files
+    from stella.report import write_report
+    from stella.scoring import write_metrics
+    from stella.simulate import DetectionNoise
+
+    run = Path(run_dir)
+    if run.exists() and not run.is_dir():
+        raise InputError(f"{run}: exists and is not a folder (--out names the run folder)")
+    run.mkdir(parents=True, exist_ok=True)
+    simulated = detector == SIMULATED
+    checkpoint = None if simulated else Path(detector)
+    if checkpoint is not None:
+        if not checkpoint.is_file():
+            raise InputError(f"{checkpoint}: checkpoint not found (--detector takes a .pt file or 'simulated')")
+        from training.checkpoint import load_checkpoint
+
+        load_checkpoint(checkpoint)  # refuse a bad checkpoint before any work
+    log = StageLog.open(run)
+    ran: list[str] = []
+    if (dataset_dir is None) == (orbit_days is None):
+        raise InputError("--dataset / --orbit-days: give exactly one of them")
+    if orbit_days is not None:
+        dataset_dir = _orbit_dataset(run, float(orbit_days), not simulated, workers, executor, ray_address,
+                                     progress, log, echo)
+    dataset = Dataset(dataset_dir)
+    poses_path = dataset.require("poses.parquet")
+    camera_path = dataset.require("camera.json")
+    gt_path = dataset.require("gt_ellipses.parquet")
+    catalogue_path = Path(catalogue) if catalogue is not None else dataset_catalogue(dataset)
+    if not catalogue_path.is_file():
+        raise InputError(f"{catalogue_path}: catalogue not found")
+
+    detections = run / "detections.parquet"
+    cda_metrics = run / "cda_metrics.json"
+    if simulated:
+        noise = DetectionNoise(noise_px=config.simulated.noise_px, outlier_fraction=config.simulated.outlier_fraction,
+                               miss_fraction=config.simulated.miss_fraction)
+        key = stage_key({"detector": SIMULATED, **to_mapping(config.simulated)}, {"gt": gt_path, "poses": poses_path})
+        if log.run("detect", key, [detections], lambda: simulate_dataset_detections(
+                dataset.root, detections, noise, config.simulated.seed), echo):
+            ran.append("detect")
+    else:
+        from stella.detect import detect_images, images_of_dataset
+
+        items = images_of_dataset(dataset)
+        if not items:
+            raise InputError(f"{dataset.images_dir}: the dataset has no images")
+        annotations = dataset.require("annotations.json")
+        key = stage_key({"detector": "checkpoint", "threshold": config.detector_threshold, "device": device,
+                         "images": [str(p) for _, p in items]},
+                        {"checkpoint": checkpoint, "annotations": annotations, "poses": poses_path})
+
+        def work() -> None:
+            from training.evaluation import evaluate_checkpoint
+
+            result = detect_images(checkpoint, items, detections, threshold=config.detector_threshold, device=device,
+                                   workers=workers, executor=executor, ray_address=ray_address, progress=progress,
+                                   source=str(dataset.root))
+            if result.n_detections == 0:
+                raise InputError(f"{checkpoint}: the detector found no crater in {result.n_images} images of "
+                                 f"{dataset.root} at threshold {result.threshold:.2f}")
+            evaluate_checkpoint(checkpoint, dataset.root, split="all", out=cda_metrics,
+                                threshold=result.threshold, device=device, progress=progress)
+
+        if log.run("detect", key, [detections, cda_metrics], work, echo):
+            ran.append("detect")
+
+    priors = run / "priors.parquet"
+    key = stage_key(to_mapping(config.priors), {"poses": poses_path})
+    if log.run("priors", key, [priors], lambda: make_dataset_priors(
+            dataset.root, priors, config.priors.sigma_pos_m, config.priors.sigma_att_deg, config.priors.seed), echo):
+        ran.append("priors")
+
+    estimates = run / "estimates.parquet"
+    key = stage_key({"locate": to_mapping(config.locate), "min_inliers": list(config.min_inliers)},
+                    {"detections": detections, "priors": priors, "catalogue": catalogue_path, "camera": camera_path})
+    if log.run("locate", key, [estimates], lambda: locate_files(
+            detections, priors, catalogue_path, camera_path, estimates, config=config.locate,
+            min_inliers=config.min_inliers, workers=workers, progress=progress, executor=executor,
+            ray_address=ray_address), echo):
+        ran.append("locate")
+
+    od = run / "od.parquet"
+    with_od = config.run_od == "always" or (config.run_od == "auto" and is_orbit_dataset(dataset))
+    if with_od:
+        key = stage_key({"od": to_mapping(config.od), "method": config.od_method},
+                        {"estimates": estimates, "poses": poses_path})
+        if log.run("od", key, [od], lambda: run_od_files(estimates, poses_path, od, method=config.od_method,
+                                                          config=config.od), echo):
+            ran.append("od")
+    else:
+        echo("[od] skipped: the poses are not epochs of one orbit (set run_od=always to force it)")
+        log.stages.pop("od", None)
+        if od.exists():
+            od.unlink()
+
+    metrics_path = run / "metrics.json"
+    scored = [estimates, od] if with_od else [estimates]
+    key = stage_key({"with_od": with_od}, {"estimates": estimates, "od": od, "poses": poses_path})
+    if log.run("metrics", key, [metrics_path], lambda: write_metrics(scored, poses_path, metrics_path), echo):
+        ran.append("metrics")
+    metrics = read_json(metrics_path)["methods"]
+
+    report_md, report_html = run / "report.md", run / "report.html"
+    key = stage_key({"worst_images": config.worst_images, "detector": detector, "report_version": 1},
+                    {"metrics": metrics_path, "estimates": estimates, "od": od, "detections": detections,
+                     "cda": cda_metrics})
+    if log.run("report", key, [report_md, report_html], lambda: write_report(
+            run, dataset, detector, config, catalogue_path, log.stages), echo):
+        ran.append("report")
+    atomic_write_json(run / "evaluate.json", {"detector": detector, "dataset": str(dataset.root),
+                                              "config": to_mapping(config), "stages": log.stages})
+    return EvaluationRun(run_dir=run, metrics=metrics, report_md=report_md, report_html=report_html, stages_run=ran)
+

@@ -1,0 +1,136 @@
+"""Augmentation (training.transforms) and training samples (training.data): flips move masks,
+ellipses and boxes together; an image without craters is a valid sample that trains."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from datagen.masks import rasterize_ellipse
+from stella.ellipse_fit import ellipse_from_mask
+from stella.io.dataset import Dataset
+from training import engine
+from training.config import AugmentConfig, DataConfig, ModelConfig
+from training.data import CraterDataset, collate
+from training.model import build_model
+from training.transforms import augment, boxes_from_masks, build_augmentation
+
+W, H = 64, 48
+ELLIPSES = np.array([[20.3, 15.7, 9.0, 5.0, 0.4], [45.0, 30.2, 6.0, 4.0, 2.2]])
+
+
+def flip_only(hflip: float, vflip: float):
+    return build_augmentation(AugmentConfig(brightness_contrast_p=0.0, hflip_p=hflip, vflip_p=vflip))
+
+
+def masks_and_image():
+    masks = np.stack([rasterize_ellipse(e, W, H) for e in ELLIPSES]).astype(np.uint8)
+    image = np.random.default_rng(0).random((H, W), dtype=np.float32)
+    return image, masks
+
+
+def check_mirrored(fitted: np.ndarray, unflipped: np.ndarray, truth: np.ndarray, axis: int, size: int) -> None:
+    """The flipped mask's ellipse is the mirror of the unflipped one's (coordinate ``axis`` -> size - 1 - it,
+    theta -> pi - theta mod pi), and the mirror of the true ellipse within the fit's accuracy."""
+    def mirror(e):
+        out = np.array(e, dtype=float)
+        out[axis] = size - 1 - out[axis]
+        out[4] = (math.pi - out[4]) % math.pi
+        return out
+
+    expected = mirror(unflipped)
+    np.testing.assert_allclose(fitted[:4], expected[:4], atol=1e-6)
+    assert angle_error(fitted[4], expected[4]) < 1e-6
+    np.testing.assert_allclose(fitted[:4], mirror(truth)[:4], atol=0.5)
+    assert angle_error(fitted[4], mirror(truth)[4]) < 0.5 / (truth[2] - truth[3])
+
+
+def angle_error(theta: float, reference: float) -> float:
+    return abs((theta - reference + math.pi / 2) % math.pi - math.pi / 2)
+
+
+def test_hflip_moves_image_masks_and_ellipses_x_to_w_minus_1_minus_x_and_theta_to_pi_minus_theta():
+    image, masks = masks_and_image()
+    flipped_image, flipped = augment(flip_only(1.0, 0.0), image, masks, seed=3)
+    np.testing.assert_array_equal(flipped_image, image[:, ::-1])
+    np.testing.assert_array_equal(flipped, masks[:, :, ::-1])
+    for k, truth in enumerate(ELLIPSES):
+        check_mirrored(ellipse_from_mask(flipped[k]), ellipse_from_mask(masks[k]), truth, axis=0, size=W)
+
+
+def test_vflip_moves_ellipses_y_to_h_minus_1_minus_y_and_theta_to_pi_minus_theta():
+    image, masks = masks_and_image()
+    flipped_image, flipped = augment(flip_only(0.0, 1.0), image, masks, seed=3)
+    np.testing.assert_array_equal(flipped_image, image[::-1, :])
+    for k, truth in enumerate(ELLIPSES):
+        check_mirrored(ellipse_from_mask(flipped[k]), ellipse_from_mask(masks[k]), truth, axis=1, size=H)
+
+
+def test_the_same_seed_gives_the_same_augmentation_and_another_seed_another():
+    image, masks = masks_and_image()
+    transform = build_augmentation(AugmentConfig())
+    first = augment(transform, image, masks, seed=11)
+    again = augment(transform, image, masks, seed=11)
+    np.testing.assert_array_equal(first[0], again[0])
+    np.testing.assert_array_equal(first[1], again[1])
+    others = [augment(transform, image, masks, seed=s)[0] for s in range(12, 16)]
+    assert any(not np.array_equal(first[0], other) for other in others)
+
+
+def test_boxes_span_the_mask_pixels_in_pixel_edge_units():
+    mask = np.zeros((1, 10, 12), np.uint8)
+    mask[0, 2:5, 3:6] = 1  # rows 2..4, columns 3..5
+    np.testing.assert_array_equal(boxes_from_masks(mask), [[3, 2, 6, 5]])
+
+
+def test_a_flipped_training_sample_has_its_boxes_recomputed_from_the_flipped_masks(smoke_dataset):
+    dataset = Dataset(smoke_dataset)
+    plain = CraterDataset(dataset, "train", DataConfig(), None)
+    flipped = CraterDataset(dataset, "train", DataConfig(),
+                            AugmentConfig(brightness_contrast_p=0.0, hflip_p=1.0, vflip_p=0.0))
+    image, target = plain[0]
+    image_f, target_f = flipped[0]
+    width = image.shape[-1]
+    assert target["masks"].shape[0] > 10
+    torch.testing.assert_close(image_f, image.flip(-1))
+    torch.testing.assert_close(target_f["masks"], target["masks"].flip(-1))
+    expected = target["boxes"][:, [2, 1, 0, 3]] * torch.tensor([-1.0, 1.0, -1.0, 1.0]) + torch.tensor(
+        [width, 0.0, width, 0.0])  # x0' = W - x1, x1' = W - x0
+    torch.testing.assert_close(target_f["boxes"], expected)
+
+
+@pytest.fixture(scope="module")
+def dataset_with_an_empty_image(smoke_dataset, tmp_path_factory):
+    """A copy of the smoke dataset whose first training image has no annotations."""
+    root = tmp_path_factory.mktemp("empty") / "data"
+    shutil.copytree(smoke_dataset, root)
+    coco = json.loads((root / "annotations.json").read_text())
+    empty_id = int(json.loads((root / "split.json").read_text())["train"][0])
+    coco["annotations"] = [a for a in coco["annotations"] if int(a["image_id"]) != empty_id]
+    (root / "annotations.json").write_text(json.dumps(coco))
+    return root, empty_id
+
+
+def test_an_image_without_craters_trains_with_a_finite_loss(dataset_with_an_empty_image):
+    root, empty_id = dataset_with_an_empty_image
+    samples = CraterDataset(Dataset(root), "train", DataConfig(crop_px=128), AugmentConfig(), seed=0)
+    assert int(samples.image_ids[0]) == empty_id
+    image, target = samples[0]
+    assert target["boxes"].shape == (0, 4) and target["masks"].shape == (0, 128, 128)
+    assert target["labels"].shape == (0,)
+    torch.manual_seed(0)
+    model = build_model(ModelConfig(pretrained=False), image_size_px=128)
+    before = model.roi_heads.box_predictor.cls_score.weight.detach().clone()
+    optimizer = torch.optim.SGD(model.parameters(), lr=0.01, momentum=0.9)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda it: 1.0)
+    losses = engine.train_one_epoch(model, optimizer, scheduler, [collate([(image, target)])],
+                                    torch.device("cpu"), clip_grad_norm=10.0)
+    assert all(math.isfinite(v) for v in losses.values())
+    assert losses["loss_classifier"] > 0 and losses["loss_objectness"] > 0  # negatives still teach
+    assert losses["loss_box_reg"] == 0.0 and losses["loss_rpn_box_reg"] == 0.0 and losses["loss_mask"] == 0.0
+    assert not torch.equal(before, model.roi_heads.box_predictor.cls_score.weight)  # the step happened
