@@ -197,7 +197,7 @@ def _orbit_dataset(run_dir: Path, days: float, rendered: bool, workers: int, exe
 def _ground_truth_only(config, folder: Path, workers: int, executor: str, ray_address: str | None,
                        progress: bool) -> None:
     """Poses, camera, catalogue and ``gt_ellipses.parquet`` of an orbit dataset, no images."""
-    from datagen.dataset import orbit_poses, make_split
+    from datagen.dataset import make_split, orbit_poses
     from datagen.masks import read_catalogue_view, write_ground_truth
     from datagen.terrain_sampling import load_terrain, synthetic_catalogue_path
     from stella.io import atomic_write_bytes, atomic_write_table, build_manifest
