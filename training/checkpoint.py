@@ -99,3 +99,57 @@ def load_detector(path: str | Path, device: str | torch.device = "cpu") -> tuple
                          f"({str(exc).splitlines()[0][:160]})") from None
     model.to(device).eval()
     return model, checkpoint
+
+
+def model_card(checkpoint_path: str | Path, run_dir: str | Path | None = None, test_metrics: dict | None = None,
+               hardware: str | None = None, notes: str = "") -> str:
+    """The model card (markdown) of an exported checkpoint: data, training, metrics, threshold."""
+    import json
+    import os
+    import platform
+
+    from stella.io import sha256_file
+
+    checkpoint = load_checkpoint(checkpoint_path)
+    history = checkpoint.get("history", [])
+    config = checkpoint["config"]
+    val = (checkpoint.get("metrics") or {}).get("val", {})
+    manifest = {}
+    if run_dir is not None and (Path(run_dir) / "manifest.json").is_file():
+        manifest = json.loads((Path(run_dir) / "manifest.json").read_text())
+    train_s = sum(h.get("train_s", 0.0) for h in history)
+    hardware = hardware or (f"{platform.machine()} CPU, {os.cpu_count()} cores, torch threads "
+                            f"{config.get('threads')}")
+    lines = [f"# Crater detector `{Path(checkpoint_path).name}`", "",
+             "Mask R-CNN on a MobileNetV2-FPN (strides 4-32), trained with `train cda` (training/).", "",
+             "| | |", "|---|---|",
+             f"| file sha256 | `{sha256_file(checkpoint_path)}` |",
+             f"| size | {Path(checkpoint_path).stat().st_size / 1e6:.1f} MB (half precision) |",
+             f"| training config | `{config.get('name')}` (resolved config inside the checkpoint) |",
+             f"| dataset | `{manifest.get('dataset', '?')}` |",
+             f"| dataset manifest sha256 | `{checkpoint.get('dataset_manifest_sha256')}` |",
+             f"| training images / samples per epoch | {(manifest.get('counts') or {}).get('train_images', '?')} / "
+             f"{(manifest.get('counts') or {}).get('samples_per_epoch', '?')} "
+             f"({(config.get('data') or {}).get('crop_px')} px crops) |",
+             f"| epochs run / chosen epoch (best validation F1) | {len(history)} / {checkpoint['epoch'] + 1} |",
+             f"| hardware | {hardware} |",
+             f"| training wall time | {train_s / 60:.1f} min of training steps, "
+             f"{sum(h.get('val_s_per_image', 0) * (val.get('images') or 0) for h in history) / 60:.1f} min of "
+             "validation |",
+             f"| confidence threshold | {checkpoint['threshold']:.2f} (best validation F1) |",
+             f"| commit | `{checkpoint.get('commit')}` |", "",
+             "## Validation per epoch", "", "| epoch | loss | precision | recall | F1 | threshold |",
+             "|---|---|---|---|---|---|"]
+    for h in history:
+        v = h["val"]
+        lines.append(f"| {h['epoch'] + 1} | {h['train'].get('loss', float('nan')):.3f} | {v['precision']:.3f} | "
+                     f"{v['recall']:.3f} | {v['f1']:.3f} | {v['threshold']:.2f} |")
+    if test_metrics:
+        lines += ["", "## Test metrics", "", "| set | precision | recall | F1 | detections / image | "
+                  "true positives / image |", "|---|---|---|---|---|---|"]
+        for name, t in test_metrics.items():
+            lines.append(f"| {name} | {t['precision']:.3f} | {t['recall']:.3f} | {t['f1']:.3f} | "
+                         f"{t['detections_per_image']:.2f} | {t['true_positives_per_image']:.2f} |")
+    if notes:
+        lines += ["", notes]
+    return "\n".join(lines) + "\n"

@@ -73,12 +73,22 @@ def evaluate_command(
 def export_command(
     checkpoint: Path = typer.Option(..., "--checkpoint", help="A train cda checkpoint (.pt), e.g. RUN/best.pt."),
     out: Path = typer.Option(..., "--out", "-o", help="Slim checkpoint for inference (half precision)."),
+    card: bool = typer.Option(True, "--card/--no-card", help="Also write the model card NAME.md beside it."),
+    test_metrics: Optional[List[Path]] = typer.Option(None, "--test-metrics", help="cda_metrics.json files of "
+                                                      "`train evaluate` to put in the card (repeatable)."),
 ) -> None:
-    """Keep only what inference needs, in half precision (the shipped checkpoints/ files)."""
-    from training.checkpoint import export_checkpoint
+    """Keep only what inference needs, in half precision (the shipped checkpoints/ files), with a model card."""
+    import json
+
+    from stella.io import atomic_write_text
+    from training.checkpoint import export_checkpoint, model_card
 
     path = export_checkpoint(checkpoint, out)
     typer.echo(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
+    if card:
+        tests = {Path(p).stem: json.loads(Path(p).read_text())["table3"] for p in (test_metrics or [])}
+        card_path = atomic_write_text(path.with_suffix(".md"), model_card(path, Path(checkpoint).parent, tests))
+        typer.echo(f"wrote {card_path}")
 
 
 main = make_main(app)
