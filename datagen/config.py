@@ -20,7 +20,7 @@ __all__ = ["CameraConfig", "IlluminationConfig", "OrbitConfig", "OrbitElementsCo
 
 
 def _bad(field_name: str, value: object, problem: str) -> ConfigError:
-    return ConfigError(f"field '{field_name}' value {value!r}: {problem}")
+    return ConfigError(f"field '{field_name}', value {value!r}: {problem}")
 
 
 @dataclass(frozen=True)

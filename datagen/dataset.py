@@ -27,7 +27,6 @@ from typing import Any, Literal, Sequence
 
 import numpy as np
 import pyarrow as pa
-import yaml
 
 from datagen.masks import MaskConfig, read_catalogue_view, write_ground_truth
 from datagen.random_poses import RandomPoseConfig, sample_random_poses
@@ -53,9 +52,9 @@ class CameraSpec:
 
     def validate(self) -> None:
         if self.width_px <= 0 or self.height_px <= 0:
-            raise ConfigError(f"field 'camera.width_px/height_px' value {self.width_px}x{self.height_px}: must be positive")
+            raise ConfigError(f"field 'camera.width_px/height_px', value {self.width_px}x{self.height_px}: must be positive")
         if not 0 < self.fov_deg < 180:
-            raise ConfigError(f"field 'camera.fov_deg' value {self.fov_deg!r}: must lie in (0, 180)")
+            raise ConfigError(f"field 'camera.fov_deg', value {self.fov_deg!r}: must lie in (0, 180)")
 
 
 @dataclass(frozen=True)
@@ -70,9 +69,9 @@ class PoseSource:
 
     def validate(self) -> None:
         if self.count < 0:
-            raise ConfigError(f"field 'poses.count' value {self.count!r}: must be >= 0")
+            raise ConfigError(f"field 'poses.count', value {self.count!r}: must be >= 0")
         if self.source == "orbit" and not self.orbit_config:
-            raise ConfigError("field 'poses.orbit_config' value None: source 'orbit' needs a datagen orbit config")
+            raise ConfigError("field 'poses.orbit_config', value None: source 'orbit' needs a datagen orbit config")
         self.random.validate()
 
 
@@ -96,7 +95,7 @@ class SplitConfig:
     def validate(self) -> None:
         parts = (self.train, self.val, self.test)
         if any(p < 0 for p in parts) or abs(sum(parts) - 1.0) > 1e-9:
-            raise ConfigError(f"field 'split' value {list(parts)!r}: fractions must be >= 0 and sum to 1")
+            raise ConfigError(f"field 'split', value {list(parts)!r}: fractions must be >= 0 and sum to 1")
 
 
 @dataclass(frozen=True)
@@ -116,7 +115,7 @@ class DatasetConfig:
 
     def validate(self) -> None:
         if self.limit is not None and self.limit < 0:
-            raise ConfigError(f"field 'limit' value {self.limit!r}: must be >= 0")
+            raise ConfigError(f"field 'limit', value {self.limit!r}: must be >= 0")
         for part in (self.camera, self.poses, self.render, self.masks, self.split):
             part.validate()
 
@@ -139,20 +138,16 @@ def load_dataset_config(path: str | Path | None, overrides: Sequence[str] = ()) 
     """
     base = Path(path).resolve().parent if path is not None else None
     if path is not None and Path(path).is_file():
-        try:
-            raw = yaml.safe_load(Path(path).read_text(encoding="utf-8")) or {}
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
+        from stella.config import read_yaml_file
+
+        raw = read_yaml_file(path) or {}
         if isinstance(raw, dict) and "orbit" in raw and "schedule" in raw:
-            from stella.config import merge, parse_overrides
+            from stella.config import from_mapping, merge, parse_overrides
 
             data = {"name": Path(path).stem, "poses": {"source": "orbit", "orbit_config": str(Path(path).resolve())},
                     "split": {"train": 0.0, "val": 0.0, "test": 1.0}}
             data = merge(data, parse_overrides(overrides)) if overrides else data
-            from stella.config import from_mapping
-
-            config = from_mapping(DatasetConfig, data, source=str(path))
-            return config
+            return from_mapping(DatasetConfig, data, source=str(path))
     try:
         config = load_config(DatasetConfig, path, overrides)
     except ConfigError as exc:

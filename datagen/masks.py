@@ -99,7 +99,7 @@ class MaskConfig:
         ]
         for name, ok in checks:
             if not ok:
-                raise ConfigError(f"field 'masks.{name}' value {getattr(self, name)!r} is out of range")
+                raise ConfigError(f"field 'masks.{name}', value {getattr(self, name)!r} is out of range")
 
 
 @dataclass(frozen=True)

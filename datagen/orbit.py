@@ -125,7 +125,7 @@ def schedule_et(config: OrbitConfig, pool: SpicePool, source: str = "config") ->
     try:
         start_et = pool.utc_to_et(schedule.start_utc)
     except SpiceError as exc:
-        raise ConfigError(f"{source}: field 'schedule.start_utc' value {schedule.start_utc!r}: {exc}") from None
+        raise ConfigError(f"{source}: field 'schedule.start_utc', value {schedule.start_utc!r}: {exc}") from None
     et = start_et + np.arange(schedule.n_epochs, dtype=np.float64) * schedule.step_s
     pool.check_coverage(et[[0, -1]], what=f"{source}: schedule epoch")
     return et

@@ -58,17 +58,17 @@ class RandomPoseConfig:
 
     def validate(self) -> None:
         if not (math.isfinite(self.altitude_km) and self.altitude_km > 0):
-            raise ConfigError(f"field 'poses.random.altitude_km' value {self.altitude_km!r}: must be positive")
+            raise ConfigError(f"field 'poses.random.altitude_km', value {self.altitude_km!r}: must be positive")
         if not self.off_nadir_deg or any(not 0.0 <= a < 90.0 for a in self.off_nadir_deg):
-            raise ConfigError(f"field 'poses.random.off_nadir_deg' value {list(self.off_nadir_deg)!r}: "
+            raise ConfigError(f"field 'poses.random.off_nadir_deg', value {list(self.off_nadir_deg)!r}: "
                               "needs one or more angles in [0, 90)")
         lo, hi = self.solar_angle_range_deg if len(self.solar_angle_range_deg) == 2 else (None, None)
         if lo is None or not 0.0 <= lo <= hi < 90.0:
-            raise ConfigError(f"field 'poses.random.solar_angle_range_deg' value {list(self.solar_angle_range_deg)!r}: "
+            raise ConfigError(f"field 'poses.random.solar_angle_range_deg', value {list(self.solar_angle_range_deg)!r}: "
                               "needs [min, max] with 0 <= min <= max < 90")
         if self.region_deg is not None:
             if len(self.region_deg) != 4 or not -90 <= self.region_deg[0] < self.region_deg[1] <= 90:
-                raise ConfigError(f"field 'poses.random.region_deg' value {self.region_deg!r}: "
+                raise ConfigError(f"field 'poses.random.region_deg', value {self.region_deg!r}: "
                                   "needs [lat_min, lat_max, lon_min, lon_max] with lat_min < lat_max")
 
 

@@ -96,7 +96,7 @@ class RenderConfig:
         ]
         for name, ok in checks:
             if not ok:
-                raise ConfigError(f"field 'render.{name}' value {getattr(self, name)!r} is out of range")
+                raise ConfigError(f"field 'render.{name}', value {getattr(self, name)!r} is out of range")
 
 
 @dataclass(frozen=True)

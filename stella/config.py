@@ -1,13 +1,19 @@
-"""Configs: one frozen dataclass per config, loaded from YAML with ``yaml.safe_load``.
+"""Configs: one frozen dataclass per config, loaded from YAML with safe-load semantics.
 
 Unknown keys are rejected with the key named; ``--set a.b=value`` overrides are applied before
 the dataclass is built (values parsed as YAML scalars, so ``--set orbit.e=0.001`` is a float).
 Nested dataclass fields become nested mappings; tuples accept YAML lists.
+
+YAML is read by :class:`StrictSafeLoader` (:func:`load_yaml`): ``yaml.SafeLoader`` (no tags, no
+objects) that also refuses a key given twice in one mapping (PyYAML keeps the last silently) and
+reads ``1e-3`` as the number it is (YAML 1.2; PyYAML's YAML 1.1 makes it a string). A quoted
+value stays a string, so ``"5"`` for a number field is refused, never taken as 5.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import re
 import types
 import typing
 from pathlib import Path
@@ -20,14 +26,60 @@ from stella.errors import ConfigError
 T = TypeVar("T")
 
 
-def _yaml11_float(value: Any) -> Any:
-    """PyYAML (YAML 1.1) reads ``1e-3`` as a string; treat such strings as the numbers they are."""
-    if isinstance(value, str):
-        try:
-            return float(value)
-        except ValueError:
-            return value
-    return value
+class DuplicateKeyError(yaml.YAMLError):
+    """A mapping of a YAML document gives the same key twice."""
+
+    def __init__(self, key: Any, line: int, first_line: int) -> None:
+        super().__init__(f"key {key!r} appears twice (lines {first_line} and {line})")
+        self.key, self.line, self.first_line = key, line, first_line
+
+
+class StrictSafeLoader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` that refuses duplicate keys and reads ``1e-3`` as a float (module docstring)."""
+
+    def construct_mapping(self, node, deep=False):
+        if isinstance(node, yaml.MappingNode):
+            self.flatten_mapping(node)
+            seen: dict[Any, int] = {}
+            for key_node, _ in node.value:
+                key = self.construct_object(key_node, deep=deep)
+                try:
+                    first = seen.get(key)
+                except TypeError:  # an unhashable key: SafeLoader's own error follows
+                    break
+                if first is not None:
+                    raise DuplicateKeyError(key, key_node.start_mark.line + 1, first)
+                seen[key] = key_node.start_mark.line + 1
+        return super().construct_mapping(node, deep=deep)
+
+
+StrictSafeLoader.yaml_implicit_resolvers = {k: list(v) for k, v in yaml.SafeLoader.yaml_implicit_resolvers.items()}
+StrictSafeLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float", re.compile(r"^[-+]?[0-9][0-9_]*(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"), list("-+0123456789"))
+StrictSafeLoader.add_constructor("tag:yaml.org,2002:map", StrictSafeLoader.construct_yaml_map)
+
+
+def load_yaml(text: str, source: str | Path = "config") -> Any:
+    """Parse YAML ``text`` with :class:`StrictSafeLoader`; any problem is one :class:`ConfigError` naming ``source``."""
+    try:
+        return yaml.load(text, Loader=StrictSafeLoader)  # noqa: S506 -- a SafeLoader subclass
+    except DuplicateKeyError as exc:
+        raise ConfigError(f"{source}: key '{exc.key}', line {exc.line}: appears twice in one mapping "
+                          f"(first on line {exc.first_line})") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{source}: not valid YAML ({str(exc).splitlines()[0]})") from None
+
+
+def read_yaml_file(path: str | Path) -> Any:
+    """A YAML file (UTF-8 text) through :func:`load_yaml`; missing, binary or non-UTF-8 files are one line."""
+    from stella.errors import InputError
+    from stella.io import read_text_file
+
+    try:
+        text = read_text_file(path, what="config file")
+    except InputError as exc:
+        raise ConfigError(str(exc)) from None
+    return load_yaml(text, source=path)
 
 
 def parse_overrides(overrides: Sequence[str]) -> dict[str, Any]:
@@ -35,19 +87,20 @@ def parse_overrides(overrides: Sequence[str]) -> dict[str, Any]:
     nested: dict[str, Any] = {}
     for item in overrides:
         if "=" not in item:
-            raise ConfigError(f"--set {item!r}: expected KEY=VALUE")
+            raise ConfigError(f"--set, {item!r}: expected KEY=VALUE")
         key, raw = item.split("=", 1)
         try:
-            value = yaml.safe_load(raw) if raw != "" else ""
-        except yaml.YAMLError:
+            value = load_yaml(raw, source="--set") if raw != "" else ""
+        except ConfigError:
             value = raw
-        value = _yaml11_float(value)
         node = nested
         parts = key.strip().split(".")
+        if not all(parts):
+            raise ConfigError(f"--set, {item!r}: empty key")
         for part in parts[:-1]:
             node = node.setdefault(part, {})
             if not isinstance(node, dict):
-                raise ConfigError(f"--set {item!r}: '{part}' is not a section")
+                raise ConfigError(f"--set, {item!r}: '{part}' is not a section")
         node[parts[-1]] = value
     return nested
 
@@ -63,13 +116,25 @@ def merge(base: Mapping[str, Any], update: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _convert(value: Any, hint: Any, where: str, source: str) -> Any:
+def _numeric_string(value: Any) -> bool:
+    if not isinstance(value, str):
+        return False
+    try:
+        float(value)
+    except ValueError:
+        return False
+    return True
+
+
+def _convert(value: Any, hint: Any, where: str, source: str, overridden: frozenset[str] = frozenset()) -> Any:
+    if where in overridden:
+        source = "--set"
     origin = typing.get_origin(hint)
     args = typing.get_args(hint)
     if dataclasses.is_dataclass(hint):
         if not isinstance(value, Mapping):
-            raise ConfigError(f"{source}: field '{where}' must be a mapping, got {value!r}")
-        return from_mapping(hint, value, source=source, prefix=where + ".")
+            raise ConfigError(f"{source}: field '{where}', value {value!r}: must be a mapping")
+        return from_mapping(hint, value, source=source, prefix=where + ".", overridden=overridden)
     if origin in (typing.Union, types.UnionType):
         if value is None and type(None) in args:
             return None
@@ -78,41 +143,42 @@ def _convert(value: Any, hint: Any, where: str, source: str) -> Any:
             if arg is type(None):
                 continue
             try:
-                return _convert(value, arg, where, source)
+                return _convert(value, arg, where, source, overridden)
             except ConfigError as exc:
                 errors.append(exc)
-        raise errors[0] if errors else ConfigError(f"{source}: field '{where}' value {value!r} is invalid")
+        raise errors[0] if errors else ConfigError(f"{source}: field '{where}', value {value!r}: is invalid")
     if origin is typing.Literal:
         if value not in args:
-            raise ConfigError(f"{source}: field '{where}' value {value!r} is not one of {list(args)}")
+            raise ConfigError(f"{source}: field '{where}', value {value!r}: is not one of {list(args)}")
         return value
     if origin in (tuple, list):
         if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{source}: field '{where}' must be a list, got {value!r}")
+            raise ConfigError(f"{source}: field '{where}', value {value!r}: must be a list")
         item_hint = args[0] if args else Any
         items = [_convert(v, item_hint, f"{where}[{i}]", source) for i, v in enumerate(value)]
         return tuple(items) if origin is tuple else items
     if hint is float:
-        value = _yaml11_float(value)
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{source}: field '{where}' value {value!r} is not a number")
+            raise ConfigError(f"{source}: field '{where}', value {value!r}: is not a number"
+                              + (" (a number in quotes is a string)" if _numeric_string(value) else ""))
         return float(value)
     if hint is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{source}: field '{where}' value {value!r} is not an integer")
+            raise ConfigError(f"{source}: field '{where}', value {value!r}: is not an integer")
         return value
     if hint is bool:
         if not isinstance(value, bool):
-            raise ConfigError(f"{source}: field '{where}' value {value!r} is not true/false")
+            raise ConfigError(f"{source}: field '{where}', value {value!r}: is not true/false")
         return value
     if hint is str:
         if not isinstance(value, (str, int, float)) or isinstance(value, bool):
-            raise ConfigError(f"{source}: field '{where}' value {value!r} is not a string")
+            raise ConfigError(f"{source}: field '{where}', value {value!r}: is not a string")
         return str(value)
     return value
 
 
-def from_mapping(cls: type[T], data: Mapping[str, Any], source: str = "config", prefix: str = "") -> T:
+def from_mapping(cls: type[T], data: Mapping[str, Any], source: str = "config", prefix: str = "",
+                 overridden: frozenset[str] = frozenset()) -> T:
     """Build the frozen dataclass ``cls`` from ``data``, rejecting unknown keys by name.
 
     A dataclass may define ``validate(self) -> None`` raising :class:`ConfigError`; it is called
@@ -124,11 +190,12 @@ def from_mapping(cls: type[T], data: Mapping[str, Any], source: str = "config", 
     fields = {f.name: f for f in dataclasses.fields(cls)}
     for key in data:
         if key not in fields:
-            raise ConfigError(f"{source}: unknown key '{prefix}{key}'")
+            where = "--set" if f"{prefix}{key}" in overridden else source
+            raise ConfigError(f"{where}: unknown key '{prefix}{key}'")
     kwargs = {}
     for name, field in fields.items():
         if name in data:
-            kwargs[name] = _convert(data[name], hints[name], prefix + name, source)
+            kwargs[name] = _convert(data[name], hints[name], prefix + name, source, overridden)
         elif field.default is dataclasses.MISSING and field.default_factory is dataclasses.MISSING:
             raise ConfigError(f"{source}: missing key '{prefix}{name}'")
     obj = cls(**kwargs)
@@ -145,18 +212,50 @@ def load_config(cls: type[T], path: str | Path | None = None, overrides: Sequenc
     if path is not None:
         path = Path(path)
         source = str(path)
-        if not path.is_file():
-            raise ConfigError(f"{path}: config file not found")
-        try:
-            loaded = yaml.safe_load(path.read_text(encoding="utf-8"))
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
-        data = loaded or {}
+        data = read_yaml_file(path) or {}
         if not isinstance(data, dict):
             raise ConfigError(f"{path}: top level must be a mapping")
+    overridden: frozenset[str] = frozenset()
     if overrides:
-        data = merge(data, parse_overrides(overrides))
-    return from_mapping(cls, data, source=source)
+        parsed = parse_overrides(overrides)
+        overridden = frozenset(_key_paths(parsed))
+        data = merge(data, parsed)
+    try:
+        return from_mapping(cls, data, source=source, overridden=overridden)
+    except ConfigError as exc:
+        raise _attributed(exc, source, overridden) from None
+
+
+def _key_paths(nested: Mapping[str, Any], prefix: str = "") -> list[str]:
+    """Dotted paths of every key (sections included) of a nested mapping."""
+    paths = []
+    for key, value in nested.items():
+        paths.append(prefix + str(key))
+        if isinstance(value, Mapping):
+            paths.extend(_key_paths(value, prefix + str(key) + "."))
+    return paths
+
+
+_FIELD_MESSAGE = re.compile(r"^field '([^']+)'(,? value )?(.*)$", re.S)
+
+
+def _attributed(exc: ConfigError, source: str, overridden: frozenset[str]) -> ConfigError:
+    """A ``validate()`` error (``field 'a.b', value V: problem``) in the one form
+    ``<file or --set>: field 'a.b', value V: problem``; other errors unchanged."""
+    message = str(exc)
+    match = _FIELD_MESSAGE.match(message)
+    if not match:
+        return exc
+    name, has_value, rest = match.groups()
+    if has_value:
+        value, sep, problem = rest.partition(": ")
+        if not sep:
+            value, _, problem = rest.partition(" ")
+        value_part = f", value {value}"
+    else:
+        value_part, problem = "", rest
+    where = "--set" if name in overridden or name.split("/")[0] in overridden else source
+    return ConfigError(f"{where}: field '{name}'{value_part}: {problem.lstrip(': ')}")
 
 
 def to_mapping(obj: Any) -> Any:

@@ -58,9 +58,9 @@ class IdentifyConfig:
         from stella.errors import ConfigError
 
         if not 0 < self.match_ratio <= 1:
-            raise ConfigError(f"field 'identify.match_ratio' value {self.match_ratio!r} must lie in (0, 1]")
+            raise ConfigError(f"field 'identify.match_ratio', value {self.match_ratio!r} must lie in (0, 1]")
         if self.epsilon <= 0:
-            raise ConfigError(f"field 'identify.epsilon' value {self.epsilon!r} must be positive")
+            raise ConfigError(f"field 'identify.epsilon', value {self.epsilon!r} must be positive")
 
 
 @dataclasses.dataclass(frozen=True)

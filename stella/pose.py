@@ -50,7 +50,7 @@ class PoseConfig:
         from stella.errors import ConfigError
 
         if self.tukey_c <= 0:
-            raise ConfigError(f"field 'pose.tukey_c' value {self.tukey_c!r} must be positive")
+            raise ConfigError(f"field 'pose.tukey_c', value {self.tukey_c!r} must be positive")
 
 
 @dataclasses.dataclass(frozen=True)

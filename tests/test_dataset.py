@@ -143,7 +143,7 @@ def test_masks_command_names_a_corrupt_image_and_preview_draws(smoke, tmp_path):
 def test_bad_config_value_is_one_line_naming_the_field(tmp_path):
     bad = tmp_path / "bad.yaml"
     bad.write_text("poses:\n  random:\n    off_nadir_deg: [95]\n")
-    with pytest.raises(InputError, match=r"bad.yaml: field 'poses.random.off_nadir_deg' value \[95.0\]"):
+    with pytest.raises(InputError, match=r"bad.yaml: field 'poses.random.off_nadir_deg', value \[95.0\]"):
         load_dataset_config(bad)
     unknown = tmp_path / "unknown.yaml"
     unknown.write_text("render:\n  colour: red\n")

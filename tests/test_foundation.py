@@ -69,7 +69,7 @@ def test_config_loads_overrides_and_rejects_unknown_keys(tmp_path):
         load_config(_Outer, path)
     with pytest.raises(ConfigError, match=r"must be >= 0"):
         load_config(_Outer, None, ["inner.e=-0.1"])
-    with pytest.raises(ConfigError, match=r"field 'rate_s' value 'fast' is not a number"):
+    with pytest.raises(ConfigError, match=r"^--set: field 'rate_s', value 'fast': is not a number$"):
         load_config(_Outer, None, ["rate_s=fast"])
     assert parse_overrides(["a.b.c=1e-3"]) == {"a": {"b": {"c": 1e-3}}}
 

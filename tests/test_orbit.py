@@ -345,9 +345,9 @@ def test_cli_writes_poses_camera_flight_file_and_manifest(tmp_path, capsys):
 
 @pytest.mark.parametrize("change, expected", [
     ({"orbit.colour": "red"}, "unknown key 'orbit.colour'"),
-    ({"orbit.e": -0.01}, "field 'orbit.e' value -0.01"),
+    ({"orbit.e": -0.01}, "field 'orbit.e', value -0.01"),
     ({"schedule.start_utc": "2070-01-01T00:00:00"}, "2070-01-01T00:00:00.000 UTC"),
-    ({"schedule.start_utc": "yesterday-ish"}, "field 'schedule.start_utc' value 'yesterday-ish'"),
+    ({"schedule.start_utc": "yesterday-ish"}, "field 'schedule.start_utc', value 'yesterday-ish'"),
     ({"spice.moon_frame": "MOON_QQ"}, "unknown frame 'MOON_QQ'"),
     ({"spice.meta_kernel": "missing.tm"}, "missing.tm not found"),
 ])
@@ -368,7 +368,7 @@ def test_console_script_prints_no_traceback(tmp_path):
                             capture_output=True, text=True, timeout=120)
     assert result.returncode == 2
     assert result.stderr.strip().splitlines() == [
-        f"error: {config}: field 'orbit.e' value -0.5: eccentricity must lie in [0, 1) (an elliptic orbit)"]
+        f"error: {config}: field 'orbit.e', value -0.5: eccentricity must lie in [0, 1) (an elliptic orbit)"]
 
 
 def test_override_on_the_command_line(tmp_path, capsys):

@@ -91,12 +91,69 @@ def atomic_write_json(path: str | os.PathLike, obj: Any) -> Path:
 def read_json(path: str | os.PathLike) -> Any:
     """Read a JSON file, turning a missing or malformed file into :class:`InputError`."""
     path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: file not found")
+    text = read_text_file(path)
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
+        return json.loads(text)
     except json.JSONDecodeError as exc:
         raise InputError(f"{path}: not valid JSON (line {exc.lineno}: {exc.msg})") from None
+
+
+def read_text_file(path: str | os.PathLike, what: str = "file") -> str:
+    """A UTF-8 text file's contents; a missing, unreadable, binary or non-UTF-8 file is one :class:`InputError`."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: {what} not found")
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read ({exc.strerror})") from None
+    if b"\x00" in data:
+        raise InputError(f"{path}: a binary file, not UTF-8 text")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{path}: not UTF-8 text (byte 0x{data[exc.start]:02x} at offset {exc.start})") from None
+
+
+def check_writable(path: str | os.PathLike, flag: str = "--out", kind: str = "file") -> Path:
+    """Check, before any work, that ``path`` can be written (``kind`` ``"file"`` or ``"dir"``); creates nothing.
+
+    A file may not be an existing folder, a folder not an existing file; the nearest existing
+    ancestor must be a folder that this process can write into (a path under a regular file, or
+    in a read-only place, is refused). Raises :class:`InputError` as one line naming ``flag``.
+    """
+    path = Path(path)
+    if kind == "file" and path.is_dir():
+        raise InputError(f"{flag}, {str(path)!r}: is an existing folder (a file is expected)")
+    if kind == "dir" and path.exists() and not path.is_dir():
+        raise InputError(f"{flag}, {str(path)!r}: is an existing file (a folder is expected)")
+    target = path if (kind == "dir" and path.is_dir()) else path.parent
+    probe = Path(os.path.abspath(target))
+    while not probe.exists():
+        if probe.parent == probe:
+            break
+        probe = probe.parent
+    if probe.exists() and not probe.is_dir():
+        raise InputError(f"{flag}, {str(path)!r}: cannot be written: {probe} is a file, not a folder")
+    if not _can_write_into(probe):
+        raise InputError(f"{flag}, {str(path)!r}: cannot be written: {probe} is not writable")
+    if kind == "file" and path.exists() and not os.access(path, os.W_OK):
+        raise InputError(f"{flag}, {str(path)!r}: cannot be written: the file is read-only")
+    return path
+
+
+def _can_write_into(folder: Path) -> bool:
+    """Whether a file can be created in ``folder`` (tried for real: ``os.access`` ignores
+    read-only mounts' subtleties and always says yes to root)."""
+    if not os.access(folder, os.W_OK | os.X_OK):
+        return False
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".stella-write-check.", dir=folder)
+    except OSError:
+        return False
+    os.close(fd)
+    os.unlink(probe)
+    return True
 
 
 def atomic_write_table(path: str | os.PathLike, table: pa.Table | Mapping[str, Any]) -> Path:

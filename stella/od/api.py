@@ -49,15 +49,15 @@ class ODConfig:
         """Range checks naming the field."""
         self.fit.validate()
         if self.propagator not in ("two-body", "j2"):
-            raise ConfigError(f"field 'propagator' value {self.propagator!r} is not one of 'two-body', 'j2'")
+            raise ConfigError(f"field 'propagator', value {self.propagator!r} is not one of 'two-body', 'j2'")
         if self.window_days is not None and not self.window_days > 0:
-            raise ConfigError(f"field 'window_days' value {self.window_days!r} must be positive")
+            raise ConfigError(f"field 'window_days', value {self.window_days!r} must be positive")
         if not 0 <= self.window_overlap_fraction <= 2:
-            raise ConfigError(f"field 'window_overlap_fraction' value {self.window_overlap_fraction!r} must lie in [0, 2]")
+            raise ConfigError(f"field 'window_overlap_fraction', value {self.window_overlap_fraction!r} must lie in [0, 2]")
         if not self.gate_k > 0:
-            raise ConfigError(f"field 'gate_k' value {self.gate_k!r} must be positive")
+            raise ConfigError(f"field 'gate_k', value {self.gate_k!r} must be positive")
         if self.min_fixes < 3:
-            raise ConfigError(f"field 'min_fixes' value {self.min_fixes!r} must be at least 3")
+            raise ConfigError(f"field 'min_fixes', value {self.min_fixes!r} must be at least 3")
 
 
 @dataclasses.dataclass(frozen=True)

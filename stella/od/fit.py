@@ -58,14 +58,14 @@ class FitSettings:
     def validate(self) -> None:
         """Range checks naming the field (``stella.config`` calls this after loading)."""
         if self.loss not in ("tukey", "huber", "mean-distance"):
-            raise ConfigError(f"field 'fit.loss' value {self.loss!r} is not one of 'tukey', 'huber', 'mean-distance'")
+            raise ConfigError(f"field 'fit.loss', value {self.loss!r} is not one of 'tukey', 'huber', 'mean-distance'")
         if not self.growth > 1.0:
-            raise ConfigError(f"field 'fit.growth' value {self.growth!r} must exceed 1")
+            raise ConfigError(f"field 'fit.growth', value {self.growth!r} must exceed 1")
         for name in ("huber_c", "tukey_c", "outlier_threshold", "initial_window_s", "tolerance_m", "min_sigma_m"):
             if not getattr(self, name) > 0:
-                raise ConfigError(f"field 'fit.{name}' value {getattr(self, name)!r} must be positive")
+                raise ConfigError(f"field 'fit.{name}', value {getattr(self, name)!r} must be positive")
         if self.sigma_fix_m is not None and not self.sigma_fix_m > 0:
-            raise ConfigError(f"field 'fit.sigma_fix_m' value {self.sigma_fix_m!r} must be positive")
+            raise ConfigError(f"field 'fit.sigma_fix_m', value {self.sigma_fix_m!r} must be positive")
         if self.min_window_fixes < 3 or self.max_iterations < 1:
             raise ConfigError("fields 'fit.min_window_fixes' (>= 3) and 'fit.max_iterations' (>= 1) out of range")
 
