@@ -16,7 +16,7 @@ import typer
 
 from stella.config import load_config, to_mapping
 from stella.errors import InputError
-from stella.io import atomic_write_json, build_manifest
+from stella.io import atomic_write_json, build_manifest, check_writable
 
 
 def _camera_for(poses_path: Path, camera_path: Optional[Path]):
@@ -46,10 +46,11 @@ def render_command(
                                               "(default $RAY_ADDRESS, else a local Ray)."),
     limit: Optional[int] = typer.Option(None, "--limit", min=0, help="Render only the first N poses."),
 ) -> None:
-    """Render every pose (resumable: existing images are kept unless --force)."""
+    """Render every pose (resumable: an existing image is kept only if it was drawn from the same inputs)."""
     from datagen.render import RenderConfig, render_poses
     from stella.io.readers import read_poses
 
+    check_writable(out, "--out", kind="dir")
     render_config = load_config(RenderConfig, config, overrides)
     pose_set = read_poses(poses)
     if limit is not None:
@@ -57,6 +58,13 @@ def render_command(
     cam, cam_path = _camera_for(poses, camera)
     if catalogue is not None and not catalogue.is_file():
         raise InputError(f"{catalogue}: catalogue file not found")
+    if catalogue is not None:
+        from stella.io import read_table
+        from stella.io.readers import validate_catalogue
+
+        validate_catalogue(read_table(catalogue), source=catalogue)
+    if dem is not None and not dem.is_file():
+        raise InputError(f"--dem, {str(dem)!r}: DEM file not found")
     result = render_poses(pose_set, cam, str(catalogue) if catalogue else None, str(out), render_config,
                           force=force, workers=workers, executor="ray" if ray else executor, ray_address=ray_address,
                           dem=str(dem) if dem else None)
@@ -64,13 +72,24 @@ def render_command(
     inputs = {"poses": poses, "camera": cam_path}
     if catalogue is not None:
         inputs["catalogue"] = catalogue
+    if dem is not None:
+        inputs["dem"] = dem
     atomic_write_json(out / "render_manifest.json", build_manifest(
         "datagen render", config=to_mapping(render_config), seeds={"render": render_config.seed}, inputs=inputs,
-        counts={"rendered": result.rendered, "kept_existing": result.skipped_existing, "failed": len(result.failed)},
+        counts={"rendered": result.rendered, "kept_existing": result.skipped_existing, "failed": len(result.failed),
+                "redrawn_existing": len(result.redrawn)},
+        redrawn={f"{k:06d}": v for k, v in result.redrawn.items()},
         seconds_per_image=result.seconds_per_image, wall_s=result.wall_s, workers=workers))
     rate = f" ({result.seconds_per_image:.2f} s/image)" if result.rendered else ""
-    typer.echo(f"rendered {result.rendered} images{rate}, "
+    redrawn = f" ({len(result.redrawn)} existing ones redrawn: {_first_reason(result.redrawn)})" if result.redrawn else ""
+    typer.echo(f"rendered {result.rendered} images{rate}{redrawn}, "
                f"kept {result.skipped_existing} existing, {len(result.failed)} failed -> {out / 'images'}")
+
+
+def _first_reason(redrawn: dict[int, str]) -> str:
+    image_id = min(redrawn)
+    more = f", and {len(redrawn) - 1} more" if len(redrawn) > 1 else ""
+    return f"{image_id:06d}.png {redrawn[image_id]}{more}"
 
 
 def masks_command(
@@ -134,6 +153,7 @@ def dataset_command(
                              executor="ray" if ray else executor, ray_address=ray_address)
     counts = manifest["counts"]
     typer.echo(f"dataset {out}: {counts['images']} images ({counts['rendered']} rendered, "
+               f"{counts['redrawn_existing_images']} of them replacing images drawn from other inputs or damaged, "
                f"{manifest['render_seconds_per_image']:.2f} s/image), {counts['annotations']} craters, "
                f"split {counts['split']}, {time.perf_counter() - started:.1f} s")
 

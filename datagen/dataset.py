@@ -35,7 +35,7 @@ from datagen.terrain_sampling import SyntheticWorldConfig, load_terrain, synthet
 from stella.config import load_config, to_mapping
 from stella.errors import ConfigError, InputError
 from stella.geometry import Camera
-from stella.io import atomic_write_bytes, atomic_write_json, atomic_write_table, build_manifest
+from stella.io import atomic_write_bytes, atomic_write_json, atomic_write_table, build_manifest, check_writable
 from stella.io.readers import poses_from_table, read_camera, read_poses
 
 #: Catalogues larger than this are referenced by path in the manifest instead of copied.
@@ -178,11 +178,39 @@ def _orbit_poses(config: DatasetConfig, out: Path, progress: bool) -> tuple[pa.T
     orbit_path = Path(config.poses.orbit_config)
     orbit_config = load_orbit_config(orbit_path)
     orbit_dir = out / "orbit"
-    if not (orbit_dir / "manifest.json").is_file():
+    if not _orbit_folder_matches(orbit_dir, orbit_config):  # absent, or made from another orbit config
         run_orbit(orbit_config, orbit_dir, config_path=orbit_path, progress=progress)
     poses = read_poses(orbit_dir / "poses.parquet")
     camera = read_camera(orbit_dir / "camera.json")
     return poses.table, camera, {"orbit_config": str(orbit_path), "orbit_folder": str(orbit_dir)}
+
+
+def _orbit_folder_matches(orbit_dir: Path, orbit_config: Any) -> bool:
+    """Whether ``orbit_dir`` holds a complete ``datagen orbit`` run of exactly ``orbit_config``."""
+    import json
+
+    from stella.io import read_json
+
+    manifest_path = orbit_dir / "manifest.json"
+    if not manifest_path.is_file():
+        return False
+    try:
+        recorded = read_json(manifest_path).get("config")
+    except (InputError, AttributeError):
+        return False
+    return recorded == json.loads(json.dumps(to_mapping(orbit_config)))
+
+
+def remove_stale_images(images_dir: Path, image_ids: np.ndarray) -> list[Path]:
+    """Delete ``images/NNNNNN.png`` files whose id is not a pose of the dataset (left by an earlier run)."""
+    keep = {f"{int(i):06d}.png" for i in image_ids}
+    removed = []
+    if images_dir.is_dir():
+        for path in sorted(images_dir.glob("*.png")):
+            if path.stem.isdigit() and path.name not in keep:
+                path.unlink()
+                removed.append(path)
+    return removed
 
 
 def build_dataset(config: DatasetConfig, out_dir: str | Path, workers: int = 1, force: bool = False,
@@ -207,10 +235,12 @@ def build_dataset(config: DatasetConfig, out_dir: str | Path, workers: int = 1, 
         executor = "ray"
     started = time.perf_counter()
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    check_writable(out, "--out", kind="dir")
+    if config.catalogue.dem is not None and not Path(config.catalogue.dem).is_file():
+        raise InputError(f"{config.catalogue.dem}: DEM file not found (config field 'catalogue.dem')")
     timings: dict[str, float] = {}
 
-    # Catalogue.
+    # Catalogue: checked where the user keeps it (errors name that file), then copied.
     t0 = time.perf_counter()
     if config.catalogue.path is not None:
         catalogue_path = Path(config.catalogue.path)
@@ -220,6 +250,8 @@ def build_dataset(config: DatasetConfig, out_dir: str | Path, workers: int = 1, 
     else:
         catalogue_path = synthetic_catalogue_path(config.catalogue.synthetic, progress=progress)
         catalogue_origin = f"synthetic world {to_mapping(config.catalogue.synthetic)} (cached at {catalogue_path})"
+    catalogue, _ = read_catalogue_view(catalogue_path)
+    out.mkdir(parents=True, exist_ok=True)
     if catalogue_path.stat().st_size <= COPY_CATALOGUE_MAX_BYTES:
         local = out / "catalogue.parquet"
         if catalogue_path.resolve() != local.resolve():
@@ -230,7 +262,6 @@ def build_dataset(config: DatasetConfig, out_dir: str | Path, workers: int = 1, 
         catalogue_used = local
     else:
         catalogue_used = catalogue_path
-    catalogue, _ = read_catalogue_view(catalogue_used)
     timings["catalogue_s"] = time.perf_counter() - t0
 
     # Poses and camera.
@@ -250,7 +281,8 @@ def build_dataset(config: DatasetConfig, out_dir: str | Path, workers: int = 1, 
     atomic_write_json(out / "camera.json", camera.to_dict())
     timings["poses_s"] = time.perf_counter() - t0
 
-    # Images.
+    # Images: drop those of poses this run does not have, redraw those made from other inputs.
+    stale = remove_stale_images(out / "images", poses.image_id)
     render_result = render_poses(poses, camera, str(catalogue_used), str(out), config.render, force=force,
                                  workers=workers, executor=executor, ray_address=ray_address, dem=config.catalogue.dem,
                                  progress=progress)
@@ -275,6 +307,7 @@ def build_dataset(config: DatasetConfig, out_dir: str | Path, workers: int = 1, 
         inputs={"config": config_path} if config_path is not None else None,
         counts={"images": len(poses), "rendered": render_result.rendered,
                 "kept_existing_images": render_result.skipped_existing, "render_failed": len(render_result.failed),
+                "redrawn_existing_images": len(render_result.redrawn), "removed_stale_images": len(stale),
                 "annotated_images": masks.n_images, "annotations": masks.n_annotations,
                 "split": {k: len(v) for k, v in split.items()}},
         catalogue={"origin": catalogue_origin, "path": str(catalogue_used), "craters": len(catalogue)},

@@ -33,6 +33,7 @@ metre-level detail survives at lunar radii); the height function itself is numpy
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -569,34 +570,134 @@ def encode_png(image: np.ndarray, bit_depth: int) -> bytes:
 _WORKER: dict[str, Any] = {}
 
 
-def _init_worker(catalogue_path: str | None, dem: str | None, config: RenderConfig, camera: dict, threads: int) -> None:
-    """Process initialiser: one terrain per process (its k-d trees are built once)."""
+def _base_terrain(catalogue_path: str | None, dem: str | None) -> Any:
+    """The height model: the catalogue's terrain (over ``dem`` if given), the DEM alone, or the bare sphere."""
     from datagen.terrain_sampling import FlatSphere, load_terrain
 
+    if catalogue_path:
+        return load_terrain(catalogue_path, dem=dem)
+    if dem:
+        from catalogue_tools.dem import Terrain, resolve_dem
+
+        return Terrain(dem=resolve_dem(dem), relief=None)
+    return FlatSphere()
+
+
+def _init_worker(catalogue_path: str | None, dem: str | None, config: RenderConfig, camera: dict, threads: int) -> None:
+    """Process initialiser: one terrain per process (its k-d trees are built once)."""
     torch.set_num_threads(max(1, int(threads)))
-    _WORKER["terrain"] = load_terrain(catalogue_path, dem=dem) if catalogue_path else FlatSphere()
+    _WORKER["terrain"] = _base_terrain(catalogue_path, dem)
     _WORKER["config"] = config
     _WORKER["camera"] = Camera.from_dict(camera)
 
 
 def _init_with_terrain(terrain: Any, config: RenderConfig, camera: dict, threads: int) -> None:
     """In-process initialiser with a height model already in memory."""
-    _init_worker(None, None, config, camera, threads)
+    torch.set_num_threads(max(1, int(threads)))
     _WORKER["terrain"] = terrain
+    _WORKER["config"] = config
+    _WORKER["camera"] = Camera.from_dict(camera)
 
 
-def _render_task(task: tuple[int, list, list, list, str]) -> tuple[int, float, str | None]:
-    """Render one pose and write its PNG atomically; returns (image_id, seconds, error or None)."""
+def _render_task(task: tuple[int, list, list, list, str, str]) -> tuple[int, float, str | None]:
+    """Render one pose and write its PNG atomically, its fingerprint inside; returns (image_id, seconds, error or None)."""
     from stella.io import atomic_write_bytes
+    from stella.io.png import with_text
 
-    image_id, position, R, sun, path = task
+    image_id, position, R, sun, path, fingerprint = task
     try:
         result = render_view(_WORKER["terrain"], np.asarray(position), np.asarray(R), np.asarray(sun),
                              _WORKER["camera"], _WORKER["config"], image_seed=image_id)
-        atomic_write_bytes(path, encode_png(result.image, _WORKER["config"].bit_depth))
+        png = with_text(encode_png(result.image, _WORKER["config"].bit_depth), FINGERPRINT_KEY, fingerprint)
+        atomic_write_bytes(path, png)
         return image_id, float(result.stats["total_s"]), None
     except InputError as exc:
         return image_id, 0.0, str(exc)
+
+
+# ----------------------------------------------------------------------------------------------
+# what an image was made from: fingerprints, and whether an existing file can be kept
+# ----------------------------------------------------------------------------------------------
+
+#: The PNG ``tEXt`` key under which ``datagen render`` stores each image's fingerprint.
+FINGERPRINT_KEY = "stella-render-fingerprint"
+#: Bumped whenever the renderer draws the same inputs differently.
+RENDERER_VERSION = 1
+#: Peak memory of :func:`render_view` per grid pixel, bytes (measured: ~480 at 256-512 px, float32 torch).
+RENDER_BYTES_PER_PIXEL = 600
+
+
+def terrain_identity(catalogue_path: str | None, dem: str | None) -> dict[str, Any]:
+    """What the height model is made of, by content: catalogue and DEM file hashes (None: not used)."""
+    from stella.io import sha256_file
+
+    identity: dict[str, Any] = {"catalogue_sha256": None, "dem_sha256": None}
+    if catalogue_path:
+        identity["catalogue_sha256"] = sha256_file(catalogue_path)
+        from pathlib import Path
+
+        meta = Path(catalogue_path).with_name(Path(catalogue_path).stem + ".meta.json")
+        if dem is None and meta.is_file():  # the catalogue's own DEM (Terrain.from_catalogue)
+            identity["catalogue_meta_sha256"] = sha256_file(meta)
+    if dem:
+        identity["dem_sha256"] = str(dem) if _is_embedded_dem(dem) else sha256_file(dem)
+    return identity
+
+
+def _is_embedded_dem(dem: Any) -> bool:
+    from catalogue_tools.dem import EMBEDDED_DEM_NAME
+
+    return str(dem) == EMBEDDED_DEM_NAME
+
+
+def image_fingerprint(image_id: int, position_moon: Any, R_moon_from_cam: Any, sun_moon: Any, camera: dict,
+                      config: RenderConfig, terrain: Any) -> str:
+    """SHA-256 of everything one image is drawn from: pose, Sun, camera, render settings, terrain, renderer version."""
+    import dataclasses
+    import hashlib
+    import json
+
+    record = {"renderer": RENDERER_VERSION, "image_id": int(image_id),
+              "position_m": [float(v) for v in np.ravel(position_moon)],
+              "R_moon_from_cam": [float(v) for v in np.ravel(R_moon_from_cam)],
+              "sun": [float(v) for v in np.ravel(sun_moon)], "camera": dict(camera),
+              "render": dataclasses.asdict(config), "terrain": terrain}
+    return hashlib.sha256(json.dumps(record, sort_keys=True).encode("utf-8")).hexdigest()
+
+
+def existing_image_problem(path: Any, fingerprint: str, camera: Camera, bit_depth: int) -> str | None:
+    """None when ``path`` is a whole PNG drawn from exactly these inputs, else why it cannot be kept."""
+    from stella.io.png import PngProblem, png_info
+
+    try:
+        info = png_info(path)
+    except PngProblem as exc:
+        return str(exc)
+    except OSError as exc:
+        return f"unreadable ({exc.strerror})"
+    if (info.width_px, info.height_px) != (camera.width_px, camera.height_px):
+        return f"size {info.width_px}x{info.height_px} px, the camera is {camera.width_px}x{camera.height_px}"
+    if info.bit_depth != bit_depth or info.colour_type != 0:
+        return f"{info.bit_depth}-bit colour type {info.colour_type}, the settings ask for {bit_depth}-bit greyscale"
+    recorded = info.text.get(FINGERPRINT_KEY)
+    if recorded is None:
+        return "no record of what it was drawn from"
+    if recorded != fingerprint:
+        return "drawn from other inputs (pose, Sun, camera, render settings or terrain)"
+    return None
+
+
+def check_render_memory(camera: Camera, config: RenderConfig, source: Any = "camera.json") -> None:
+    """One-line :class:`InputError` when one image of ``camera`` needs more memory than this machine has."""
+    from stella.io import physical_memory_bytes
+
+    pixels = (camera.width_px + 2 * config.grid_margin_px) * (camera.height_px + 2 * config.grid_margin_px)
+    need = pixels * RENDER_BYTES_PER_PIXEL
+    have = physical_memory_bytes()
+    if have is not None and need > have:
+        raise InputError(f"{source}: field 'width_px/height_px', value {camera.width_px}x{camera.height_px}: "
+                         f"rendering one image needs about {need / 2**30:.1f} GiB of memory, this machine has "
+                         f"{have / 2**30:.1f} GiB")
 
 
 @dataclass(frozen=True)
@@ -608,20 +709,28 @@ class RenderRunResult:
     failed: dict[int, str]
     seconds_per_image: float
     wall_s: float
+    #: Existing images redrawn because they could not be kept: image id -> why.
+    redrawn: dict[int, str] = dataclasses.field(default_factory=dict)
 
 
 def render_poses(poses: Any, camera: Camera, catalogue_path: str | None, out_dir: str, config: RenderConfig,
                  force: bool = False, workers: int = 1, use_ray: bool = False, threads: int | None = None,
                  dem: str | None = None, progress: bool = True, terrain: Any = None, executor: str = "process",
-                 ray_address: str | None = None) -> RenderRunResult:
+                 ray_address: str | None = None, terrain_key: Any = None) -> RenderRunResult:
     """Render every pose of a :class:`datagen.random_poses.PoseSet` to ``out_dir/images/{image_id:06d}.png``.
 
-    Resumable: an existing image is kept unless ``force``. ``workers`` processes on this machine
+    Resumable: an existing image is kept only when it is a whole PNG (every chunk's CRC, ``IEND``
+    at the end) of the camera's size and the configured bit depth whose recorded fingerprint
+    (:func:`image_fingerprint`: pose, Sun, camera, render settings, catalogue and DEM hashes)
+    equals this run's; every other existing image is redrawn (``force`` redraws all).
+    ``workers`` processes on this machine
     (each with ``threads`` torch threads; default: the cores shared out), or a Ray cluster with
     ``executor="ray"`` (or ``use_ray``; ``pip install .[cluster]``), joining ``ray_address``: the
     runner of :func:`stella.io.runner.run_items`. ``threads`` torch threads per process (default 1).
-    ``catalogue_path`` None renders the bare sphere; ``terrain`` (a height model already in
-    memory) replaces the catalogue's terrain when rendering in this process (``workers=1``).
+    ``catalogue_path`` None renders the DEM alone (``dem``) or the bare sphere; ``terrain`` (a height
+    model already in memory) replaces the catalogue's terrain when rendering in this process
+    (``workers=1``), and ``terrain_key`` then names it in the fingerprints (default: the catalogue
+    and DEM hashes).
     """
     from pathlib import Path
 
@@ -630,21 +739,32 @@ def render_poses(poses: Any, camera: Camera, catalogue_path: str | None, out_dir
     from stella.io.runner import run_items
 
     started = time.perf_counter()
+    if dem is not None and not _is_embedded_dem(dem) and not Path(dem).is_file():
+        raise InputError(f"--dem, {str(dem)!r}: DEM file not found")
+    check_render_memory(camera, config)
+    identity = terrain_key if terrain_key is not None else terrain_identity(catalogue_path, dem)
+    camera_dict = camera.to_dict()
     images = Path(out_dir) / "images"
     images.mkdir(parents=True, exist_ok=True)
     tasks = []
     skipped = 0
+    redrawn: dict[int, str] = {}
     for row in range(len(poses)):
         image_id = int(poses.image_id[row])
         path = images / f"{image_id:06d}.png"
-        if path.is_file() and not force:
-            skipped += 1
-            continue
         sun = poses.sun_moon[row]
         if not np.all(np.isfinite(sun)):
             raise InputError(f"poses: image_id {image_id}: no Sun direction (columns sun_x, sun_y, sun_z)")
+        fingerprint = image_fingerprint(image_id, poses.position_moon[row], poses.R_moon_from_cam[row], sun,
+                                        camera_dict, config, identity)
+        if path.exists() and not force:
+            problem = existing_image_problem(path, fingerprint, camera, config.bit_depth)
+            if problem is None:
+                skipped += 1
+                continue
+            redrawn[image_id] = problem
         tasks.append((image_id, poses.position_moon[row].tolist(), poses.R_moon_from_cam[row].tolist(),
-                      sun.tolist(), str(path)))
+                      sun.tolist(), str(path), fingerprint))
     workers = max(1, int(workers))
     if threads is None:
         # One torch thread per process: intra-op threads spin badly on a shared or busy machine;
@@ -678,4 +798,4 @@ def render_poses(poses: Any, camera: Camera, catalogue_path: str | None, out_dir
         torch.set_num_threads(previous)  # the in-process worker set its own thread count
     return RenderRunResult(rendered=len(seconds), skipped_existing=skipped, failed=failed,
                            seconds_per_image=float(np.mean(seconds)) if seconds else float("nan"),
-                           wall_s=time.perf_counter() - started)
+                           wall_s=time.perf_counter() - started, redrawn=redrawn)

@@ -142,6 +142,14 @@ def check_writable(path: str | os.PathLike, flag: str = "--out", kind: str = "fi
     return path
 
 
+def physical_memory_bytes() -> int | None:
+    """This machine's physical memory, bytes (None where the OS does not say)."""
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
 def _can_write_into(folder: Path) -> bool:
     """Whether a file can be created in ``folder`` (tried for real: ``os.access`` ignores
     read-only mounts' subtleties and always says yes to root)."""
