@@ -118,8 +118,13 @@ class SpiceConfig:
     moon_frame: str = "IAU_MOON"
 
     def validate(self) -> None:
+        from stella.io.spice import moon_fixed_frame_problem
+
         if not self.moon_frame.strip():
             raise _bad("spice.moon_frame", self.moon_frame, "must name a SPICE frame (IAU_MOON, MOON_ME, ...)")
+        problem = moon_fixed_frame_problem(self.moon_frame)
+        if problem:
+            raise _bad("spice.moon_frame", self.moon_frame, problem)
         if self.meta_kernel is not None and not self.meta_kernel.strip():
             raise _bad("spice.meta_kernel", self.meta_kernel, "must be a path to a .tm file or null")
 
@@ -166,4 +171,8 @@ def load_orbit_config(path: str | Path | None, overrides: Sequence[str] = ()) ->
         resolved = str((Path(path).parent / Path(meta)).resolve())
         config = OrbitConfig(config.orbit, config.schedule, config.camera, config.illumination,
                              SpiceConfig(resolved, config.spice.moon_frame), config.output)
+    if config.spice.meta_kernel is not None and not Path(config.spice.meta_kernel).is_file():
+        where = "--set" if any(o.strip().startswith("spice.meta_kernel=") for o in overrides) else source
+        raise ConfigError(f"{where}: field 'spice.meta_kernel', value {meta!r}: meta-kernel file not found "
+                          f"(looked for {config.spice.meta_kernel})")
     return config

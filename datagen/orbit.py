@@ -127,7 +127,7 @@ def schedule_et(config: OrbitConfig, pool: SpicePool, source: str = "config") ->
     except SpiceError as exc:
         raise ConfigError(f"{source}: field 'schedule.start_utc', value {schedule.start_utc!r}: {exc}") from None
     et = start_et + np.arange(schedule.n_epochs, dtype=np.float64) * schedule.step_s
-    pool.check_coverage(et[[0, -1]], what=f"{source}: schedule epoch")
+    pool.check_coverage(et[[0, -1]], what=f"{source}: field 'schedule', epoch")
     return et
 
 

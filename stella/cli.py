@@ -39,8 +39,18 @@ def od_command(
     import numpy as np
 
     from stella.config import load_config
+    from stella.errors import InputError
+    from stella.io import check_writable
+    from stella.io.spice import moon_fixed_frame_problem
     from stella.od.api import ODConfig
     from stella.od.tables import run_od_files
+
+    problem = moon_fixed_frame_problem(moon_frame)
+    if problem:
+        raise InputError(f"--moon-frame, {moon_frame!r}: {problem}")
+    if meta_kernel is not None and not Path(meta_kernel).is_file():
+        raise InputError(f"--meta-kernel, {meta_kernel!r}: meta-kernel file not found")
+    check_writable(out, "--out")
 
     flags = [f"window_days={window_days}"] if window_days is not None else []
     flags += [f"propagator={propagator}"] if propagator is not None else []
@@ -54,6 +64,8 @@ def od_command(
                f"median sigma {float(np.nanmedian(result.sigma_pos_m)):.2f} m, {result.message}, "
                f"{result.runtime_s:.2f} s -> {table_path}, {sidecar}")
     if not result:
+        typer.echo(f"error: {estimates}: method '{method}': the orbit fit did not converge ({result.message}); "
+                   f"{table_path} and {sidecar} hold the last iterate for inspection", err=True)
         raise typer.Exit(code=1)
 
 

@@ -14,11 +14,13 @@ from stella.io.readers import read_poses as read_pose_set
 from stella.simulate import DetectionNoise, draw_prior, simulate_detections
 
 
-def _dataset_file(dataset: str | Path, name: str) -> Path:
+def poses_file(dataset: str | Path) -> Path:
+    """The pose table a user named: ``dataset`` itself when it is a file (any name), else the
+    folder's ``poses.parquet``. The file named is the file read, and the one a manifest records."""
     dataset = Path(dataset)
-    if dataset.is_file() and dataset.name == name:
+    if dataset.is_file():
         return dataset
-    return Dataset(dataset).path(name)
+    return Dataset(dataset).path("poses.parquet")
 
 
 def read_poses(dataset: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -27,7 +29,7 @@ def read_poses(dataset: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     ``dataset`` is the folder, or a poses table itself (any file name).
     """
     path = Path(dataset)
-    poses = read_pose_set(path) if path.is_file() and path.suffix == ".parquet" else Dataset(path).poses
+    poses = read_pose_set(path) if path.is_file() else Dataset(path).poses
     return poses.image_id, poses.position_moon, poses.R_moon_from_cam
 
 
@@ -95,6 +97,6 @@ def make_dataset_priors(dataset: str | Path, out: str | Path, sigma_pos_m: float
     atomic_write_json(out.with_name(out.stem + ".manifest.json"),
                       build_manifest("stella make-priors", config={"sigma_pos_m": sigma_pos_m,
                                                                     "sigma_att_deg": sigma_att_deg},
-                                     seeds={"seed": seed}, inputs={"poses": _dataset_file(dataset, "poses.parquet")},
+                                     seeds={"seed": seed}, inputs={"poses": poses_file(dataset)},
                                      counts={"priors": len(priors)}))
     return len(priors)

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stella.datasets import read_poses
+from stella.datasets import poses_file, read_poses
 from stella.geometry import angular_error_rad, position_error_m, quaternion_to_matrix, surface_error_m
 from stella.io import atomic_write_json, build_manifest
 from stella.io.readers import read_estimates
@@ -30,7 +30,7 @@ def _stats(values: np.ndarray) -> dict:
 def score_estimates(estimates_path: str | Path, poses_path: str | Path) -> dict:
     """Metrics per method of an estimates table against the true poses of a dataset."""
     true_ids, true_pos, true_R = read_poses(poses_path)
-    data = read_estimates(estimates_path, known_image_ids=true_ids, poses_source=poses_path)
+    data = read_estimates(estimates_path, known_image_ids=true_ids, poses_source=poses_file(poses_path))
     lookup = {int(i): k for k, i in enumerate(true_ids)}
     out: dict = {}
     methods = sorted(set(data["method"].tolist()))
@@ -85,7 +85,7 @@ def write_metrics(estimates_paths: list[str | Path], poses_path: str | Path, out
     for path in estimates_paths:
         for name, m in score_estimates(path, poses_path).items():
             metrics[name] = m
-    manifest = build_manifest("stella metrics", inputs={"poses": poses_path,
+    manifest = build_manifest("stella metrics", inputs={"poses": poses_file(poses_path),
                                                         **{f"estimates_{k}": p for k, p in enumerate(estimates_paths)}})
     atomic_write_json(out_path, {"methods": metrics, "manifest": manifest})
     return metrics

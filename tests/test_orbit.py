@@ -348,8 +348,9 @@ def test_cli_writes_poses_camera_flight_file_and_manifest(tmp_path, capsys):
     ({"orbit.e": -0.01}, "field 'orbit.e', value -0.01"),
     ({"schedule.start_utc": "2070-01-01T00:00:00"}, "2070-01-01T00:00:00.000 UTC"),
     ({"schedule.start_utc": "yesterday-ish"}, "field 'schedule.start_utc', value 'yesterday-ish'"),
-    ({"spice.moon_frame": "MOON_QQ"}, "unknown frame 'MOON_QQ'"),
-    ({"spice.meta_kernel": "missing.tm"}, "missing.tm not found"),
+    ({"spice.moon_frame": "MOON_PA_QQ"}, "unknown frame 'MOON_PA_QQ'"),
+    ({"spice.moon_frame": "J2000"}, "field 'spice.moon_frame', value 'J2000': is not a Moon-fixed frame"),
+    ({"spice.meta_kernel": "missing.tm"}, "field 'spice.meta_kernel', value 'missing.tm': meta-kernel file not found"),
 ])
 def test_cli_bad_config_exits_non_zero_with_one_line(tmp_path, capsys, change, expected):
     config = write_config(tmp_path, **change)

@@ -48,10 +48,11 @@ class Column:
     high_open: bool = False
     range_text: str | None = None
     meaning: str = ""
+    high_text: str | None = None  # the problem when only the (sanity) upper bound fails
 
     def describe_range(self) -> str:
         if self.range_text:
-            return f"is outside {self.range_text}"
+            return self.range_text if self.range_text.startswith("is ") else f"is outside {self.range_text}"
         if self.low == 0 and self.low_open and self.high is None:
             return "must be positive"
         if self.high is None:
@@ -135,6 +136,17 @@ def _above_moon() -> RowCheck:
                                  f"{MOON_RADIUS_M:.0f} m sphere (positions are MOON_FIXED metres)")
 
 
+def _finite_unit_quaternion() -> RowCheck:
+    """Rows with an attitude (all four components finite) must hold a unit quaternion; NaN means none."""
+    names = ("qw", "qx", "qy", "qz")
+
+    def norm(c):
+        return np.sqrt(sum(c[n] ** 2 for n in names))
+
+    return RowCheck("qw", lambda c: np.all([np.isfinite(c[n]) for n in names], axis=0) & (np.abs(norm(c) - 1.0) > UNIT_TOLERANCE),
+                    lambda c, k: f"gives a quaternion (qw, qx, qy, qz) of norm {float(norm(c)[k]):.9f}, expected 1")
+
+
 def _ok_has_position() -> tuple[RowCheck, ...]:
     # A row with status 'ok' carries a position; other rows hold NaN there.
     return tuple(RowCheck(name, lambda c, n=name: (c["status"] == "ok") & ~np.isfinite(c[n]),
@@ -153,7 +165,12 @@ def _i(name: str, **kw: Any) -> Column:
 _PI = dict(low=0.0, high=math.pi, high_open=True, range_text="[0, pi)")
 _POSITIVE = dict(low=0.0, low_open=True)
 _NONNEGATIVE = dict(low=0.0)
-_ELLIPSE = (_f("x_px"), _f("y_px"), _f("a_px", **_POSITIVE), _f("b_px", **_POSITIVE), _f("theta_rad", **_PI))
+#: Largest pixel coordinate or semi-axis an ellipse table may hold: 1000 times a 1024 px image, far
+#: beyond any image; larger values (1e300) are corrupt and would overflow the conic arithmetic.
+MAX_PX = 1.0e6
+_PX = dict(low=-MAX_PX, high=MAX_PX, range_text=f"is outside [-{MAX_PX:g}, {MAX_PX:g}] px (far beyond any image)")
+_AXIS = dict(low=0.0, low_open=True, high=MAX_PX, high_text=f"exceeds {MAX_PX:g} px (far beyond any image)")
+_ELLIPSE = (_f("x_px", **_PX), _f("y_px", **_PX), _f("a_px", **_AXIS), _f("b_px", **_AXIS), _f("theta_rad", **_PI))
 _POSITION = (_f("x_m"), _f("y_m"), _f("z_m"))
 _QUATERNION = (_f("qw"), _f("qx"), _f("qy"), _f("qz"))
 
@@ -200,7 +217,7 @@ _ESTIMATE_COLUMNS = (_i("image_id"), Column("method", "string"), Column("status"
                      _f("runtime_s", low=0.0, nan=True, required=False))
 
 ESTIMATES = TableSchema("estimates", "estimates.parquet", _ESTIMATE_COLUMNS, unique=("image_id", "method"),
-                        checks=_ok_has_position())
+                        checks=(*_ok_has_position(), _finite_unit_quaternion()))
 
 MATCHES = TableSchema(
     "matches", "estimates.matches.parquet",
@@ -211,7 +228,7 @@ OD = TableSchema(
     "od", "od.parquet",
     (*_ESTIMATE_COLUMNS, _f("sigma_pos_m", nan=True, low=0.0), _f("et_s"), _f("fix_residual_m", nan=True),
      Column("is_outlier", "bool"), _f("gate_distance", nan=True)),
-    unique=("image_id", "method"), checks=_ok_has_position())
+    unique=("image_id", "method"), checks=(*_ok_has_position(), _finite_unit_quaternion()))
 
 #: Every boundary table, by name.
 TABLES: dict[str, TableSchema] = {t.name: t for t in (POSES, CATALOGUE, GT_ELLIPSES, DETECTIONS, PRIORS, ESTIMATES,
@@ -284,7 +301,17 @@ def check_values(column: Column, values: np.ndarray, source: Any, rows: np.ndarr
             bad |= (values >= column.high) if column.high_open else (values > column.high)
     if bad.any():
         k = int(np.flatnonzero(bad)[0])
-        raise _fail(source, column.name, row_of(k), _plain(values[k]), column.describe_range())
+        raise _fail(source, column.name, row_of(k), _plain(values[k]), _range_problem(column, values[k]))
+
+
+def _range_problem(column: Column, value: Any) -> str:
+    """How ``value`` breaks ``column``'s range; a column with a sanity ceiling (``high_text``) names
+    the side that failed, so that 0 "must be positive" and 1e300 "exceeds ..."."""
+    if column.high_text is None:
+        return column.describe_range()
+    if column.high is not None and (value >= column.high if column.high_open else value > column.high):
+        return column.high_text
+    return dataclasses.replace(column, high=None, range_text=None, high_text=None).describe_range()
 
 
 def validate_table(table: pa.Table, schema: TableSchema, source: str | Path) -> dict[str, np.ndarray]:

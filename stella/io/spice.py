@@ -92,6 +92,23 @@ __all__ = [
 ]
 
 DEFAULT_MOON_FRAME = "IAU_MOON"
+#: The Moon-fixed frames accepted wherever ``MOON_FIXED`` is meant (and their kernel-specific
+#: realisations such as ``MOON_ME_DE440_ME421`` or ``MOON_PA_DE421``).
+MOON_FIXED_FRAMES = ("IAU_MOON", "MOON_ME", "MOON_PA")
+
+
+def is_moon_fixed_frame(name: str) -> bool:
+    """Whether ``name`` is one of :data:`MOON_FIXED_FRAMES` (or a kernel-specific ``MOON_ME_*`` / ``MOON_PA_*``)."""
+    name = str(name).strip().upper()
+    return name in MOON_FIXED_FRAMES or name.startswith(("MOON_ME_", "MOON_PA_"))
+
+
+def moon_fixed_frame_problem(name: str) -> str | None:
+    """None for a Moon-fixed frame, else the problem in words (inertial frames such as J2000 are refused)."""
+    if is_moon_fixed_frame(name):
+        return None
+    return (f"is not a Moon-fixed frame (expected one of {', '.join(MOON_FIXED_FRAMES)}; positions are "
+            "MOON_FIXED, so an inertial or other body's frame would fit the wrong geometry)")
 J2000_JD = 2451545.0
 SECONDS_PER_DAY = 86400.0
 
@@ -511,7 +528,7 @@ class SpicePool:
             bad = float(et[outside[0]])
             bad_utc = self.et_to_utc(bad)[0] if np.isfinite(bad) else str(bad)
             first, last = self.et_to_utc(np.array([start, end]))
-            raise SpiceError(f"{what} {bad_utc} UTC (ET {bad:.3f} s) is outside the SPICE kernels' "
+            raise SpiceError(f"{what}, {bad_utc} UTC (ET {bad:.3f} s): is outside the SPICE kernels' "
                              f"coverage {first} .. {last} UTC")
 
     # ---- frames ----------------------------------------------------------------------------
@@ -711,7 +728,7 @@ def _frame_pck_coverage(frame: str, pck_files: Sequence[Path]) -> tuple[float, f
 
 def _load_meta_kernel(meta_kernel: Path, moon_frame: str) -> SpicePool:
     if not meta_kernel.is_file():
-        raise SpiceError(f"meta-kernel {meta_kernel} not found")
+        raise SpiceError(f"{meta_kernel}: meta-kernel not found")
     for file in _meta_kernel_files(meta_kernel):
         if not file.is_file():
             raise SpiceError(f"meta-kernel {meta_kernel}: kernel file {file} not found "
