@@ -71,6 +71,12 @@ def build_catalogue(config: BuildConfig, progress: bool = True) -> dict[str, Any
     if config.rim_points < 1:
         raise InputError(f"--rim-points {config.rim_points}: must be >= 1")
     out = Path(config.out)
+    if config.seed < 0:
+        raise InputError(f"--seed, {config.seed}: must be >= 0")
+    from stella.io import check_writable
+
+    check_writable(out, "--out")
+    check_writable(meta_path_for(out), "--out")
     timings: dict[str, float] = {}
     start = time.perf_counter()
     inputs: dict[str, str] = {}

@@ -96,6 +96,26 @@ def _to_float(path: Path, column: str, array: pa.Array, first_row: int) -> np.nd
     return values.to_numpy(zero_copy_only=False).astype(float)
 
 
+#: No crater is wider than the Moon (South Pole-Aitken, the largest basin, is about 2,500 km).
+MAX_DIAMETER_KM = 3474.8
+
+
+def _check_unique_ids(path: Path, ids: list[pa.Array]) -> None:
+    """``CRATER_ID`` must be unique over the whole file (the id arrays of every block, in order)."""
+    if not ids:
+        return
+    codes = pa.chunked_array(ids).combine_chunks().dictionary_encode().indices.to_numpy(zero_copy_only=False)
+    first = np.unique(codes, return_index=True)[1]
+    if first.size == codes.size:
+        return
+    repeated = np.ones(codes.size, dtype=bool)
+    repeated[first] = False
+    row = int(np.flatnonzero(repeated)[0])
+    first_row = int(np.flatnonzero(codes == codes[row])[0])
+    value = pa.chunked_array(ids)[row].as_py()
+    raise _problem(path, row + 1, "CRATER_ID", value, f"appears more than once (first on data row {first_row + 1})")
+
+
 def _check(path: Path, column: str, values: np.ndarray, bad: np.ndarray, first_row: int, problem: str) -> None:
     if np.any(bad):
         k = int(np.flatnonzero(bad)[0])
@@ -122,7 +142,10 @@ def _convert_block(path: Path, batch: pa.RecordBatch, first_row: int, keep: Robb
                "longitude outside [-180, 360]")
     d = num["DIAM_CIRC_IMG"]
     _check(path, "DIAM_CIRC_IMG", d, ~(d > 0.0), first_row, "diameter must be > 0 km")
+    _check(path, "DIAM_CIRC_IMG", d, d > MAX_DIAMETER_KM, first_row, f"diameter exceeds the Moon's ({MAX_DIAMETER_KM:g} km)")
     major, minor, angle = num["DIAM_ELLI_MAJOR_IMG"], num["DIAM_ELLI_MINOR_IMG"], num["DIAM_ELLI_ANGLE_IMG"]
+    _check(path, "DIAM_ELLI_MAJOR_IMG", major, np.isfinite(major) & (major > MAX_DIAMETER_KM), first_row,
+           f"diameter exceeds the Moon's ({MAX_DIAMETER_KM:g} km)")
     _check(path, "DIAM_ELLI_MINOR_IMG", minor, np.isfinite(minor) & ~(minor > 0.0), first_row, "axis must be > 0 km")
     _check(path, "DIAM_ELLI_MINOR_IMG", minor, np.isfinite(minor) & np.isfinite(major) & (minor > major * (1 + 1e-9)),
            first_row, "minor axis larger than DIAM_ELLI_MAJOR_IMG")
@@ -188,6 +211,7 @@ def read_robbins_csv(path: str | Path, keep: RobbinsFilter | None = None,
                                    include_columns=list(ROBBINS_COLUMNS))
     read = pacsv.ReadOptions(block_size=_BLOCK_BYTES, encoding="utf8")
     parts: list[pa.Table] = []
+    all_ids: list[pa.Array] = []
     n_rows = n_fallback = 0
     total_estimate = _estimate_rows(path)
     try:
@@ -198,6 +222,7 @@ def read_robbins_csv(path: str | Path, keep: RobbinsFilter | None = None,
                     batch = reader.read_next_batch()
                 except StopIteration:
                     break
+                all_ids.append(batch.column("CRATER_ID"))
                 table, fallback = _convert_block(path, batch, n_rows + 1, keep)
                 n_rows += batch.num_rows
                 n_fallback += fallback
@@ -209,6 +234,7 @@ def read_robbins_csv(path: str | Path, keep: RobbinsFilter | None = None,
         raise InputError(f"{path}: malformed CSV after data row {n_rows} ({message})") from None
     if n_rows == 0:
         raise InputError(f"{path}: no data rows")
+    _check_unique_ids(path, all_ids)
     if parts:
         table = pa.concat_tables(parts).combine_chunks()
     else:

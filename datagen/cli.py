@@ -29,7 +29,9 @@ def orbit_command(
     """Propagate a mapping orbit, point a forward-looking camera, keep the sunlit poses."""
     from datagen.config import load_orbit_config
     from datagen.orbit import run_orbit
+    from stella.io import check_writable
 
+    check_writable(out, "--out", kind="dir")
     resolved = load_orbit_config(config, overrides or ())
     manifest = run_orbit(resolved, out, config_path=config, progress=progress)
     counts = manifest["counts"]

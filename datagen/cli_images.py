@@ -108,6 +108,8 @@ def masks_command(
 
     mask_config = load_config(MaskConfig, config, overrides)
     folder = Dataset(dataset)
+    for name in ("gt_ellipses.parquet", "annotations.json", "masks_manifest.json"):
+        check_writable(dataset / name, "--dataset")
     poses, camera = folder.poses, folder.camera
     view, _ = read_catalogue_view(catalogue)
     terrain = load_terrain(str(catalogue), dem=str(dem) if dem else None) if mask_config.check_terrain_occlusion else None

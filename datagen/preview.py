@@ -7,7 +7,9 @@ from pathlib import Path
 import numpy as np
 
 from stella.errors import InputError
-from stella.io import atomic_write_bytes, read_table
+from stella.io import atomic_write_bytes, check_writable
+from stella.io.png import PngProblem, png_info
+from stella.io.readers import read_gt_ellipses
 
 #: Outline colour (BGR) and width of the drawn ellipses.
 ELLIPSE_COLOUR_BGR = (40, 220, 255)
@@ -52,17 +54,21 @@ def write_preview(dataset_dir: str | Path, image_id: int, out_path: str | Path |
     image_path = folder / "images" / f"{int(image_id):06d}.png"
     if not image_path.is_file():
         raise InputError(f"{image_path}: image not found (dataset {folder}, image_id {int(image_id)})")
+    out = Path(out_path) if out_path is not None else folder / "previews" / f"preview_{int(image_id):06d}.png"
+    check_writable(out, "--out")
+    if image_path.suffix.lower() == ".png":
+        try:
+            png_info(image_path)  # a damaged PNG is named here, before libpng prints its own line
+        except PngProblem as exc:
+            raise InputError(f"{image_path}: {exc}") from None
     image = cv2.imread(str(image_path), cv2.IMREAD_UNCHANGED)
     if image is None:
         raise InputError(f"{image_path}: not a readable image")
-    table = read_table(folder / "gt_ellipses.parquet", required=("image_id", "x_px", "y_px", "a_px", "b_px", "theta_rad"))
-    ids = table["image_id"].to_numpy()
-    rows = np.flatnonzero(ids == int(image_id))
-    ellipses = np.column_stack([table[c].to_numpy()[rows] for c in ("x_px", "y_px", "a_px", "b_px", "theta_rad")])
+    ids, _, all_ellipses = read_gt_ellipses(folder / "gt_ellipses.parquet")
+    ellipses = all_ellipses[ids == int(image_id)]
     canvas = draw_ellipses(image, ellipses)
     if scale != 1.0:
         canvas = cv2.resize(canvas, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-    out = Path(out_path) if out_path is not None else folder / "previews" / f"preview_{int(image_id):06d}.png"
     ok, buffer = cv2.imencode(".png", canvas)
     if not ok:
         raise InputError(f"{out}: PNG encoding failed")

@@ -20,7 +20,7 @@ def _check_range(flag: str, value: float, low: float | None, high: float | None,
         (high is None or (value < high if upper_open else value <= high))
     if not ok:
         bounds = f"[{low}, {high})" if upper_open else f">= {low}" if high is None else f"[{low}, {high}]"
-        raise InputError(f"{flag}: value {value!r} must be {bounds}")
+        raise InputError(f"{flag}, {value!r}: must be {bounds}")
 
 
 def register(app: typer.Typer) -> None:
@@ -42,10 +42,14 @@ def register(app: typer.Typer) -> None:
         set_: List[str] = typer.Option([], "--set", help="override a config value, e.g. identify.epsilon=15"),
     ) -> None:
         """Identify craters (PECAN) and estimate each image's pose (robust PnC)."""
+        from stella.io import check_writable
         from stella.locate import LocateConfig, locate_files
 
         _check_range("--workers", workers, 1, None)
+        for value in min_inliers:
+            _check_range("--min-inliers", value, 1, None)
         cfg = load_config(LocateConfig, config, set_)
+        check_writable(out, "--out")
         counts = locate_files(detections, priors, catalogue, camera, out, cfg, min_inliers=min_inliers,
                               workers=workers, executor=executor, ray_address=ray_address)
         typer.echo(" ".join(f"{k}={v}" for k, v in counts.items()) + f" -> {out}")
@@ -61,11 +65,14 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Detections from the ground truth: noise, spurious and missed craters (paper's geometry-only setting)."""
         from stella.datasets import simulate_dataset_detections
+        from stella.io import check_writable
         from stella.simulate import DetectionNoise
 
         _check_range("--noise-px", noise_px, 0.0, None)
         _check_range("--outlier-fraction", outlier_fraction, 0.0, 1.0, upper_open=True)
         _check_range("--miss-fraction", miss_fraction, 0.0, 1.0, upper_open=True)
+        _check_range("--seed", seed, 0, None)
+        check_writable(out, "--out")
         n = simulate_dataset_detections(dataset, out, DetectionNoise(noise_px, outlier_fraction, miss_fraction), seed)
         typer.echo(f"{n} detections -> {out}")
 
@@ -76,7 +83,10 @@ def register(app: typer.Typer) -> None:
         out: Path = typer.Option(Path("metrics.json"), help="metrics.json to write"),
     ) -> None:
         """Position, angular and observed-surface errors per method against the true poses."""
+        from stella.io import check_writable
         from stella.scoring import format_metrics, write_metrics
+
+        check_writable(out, "--out")
 
         metrics = write_metrics(list(estimates), poses, out)
         typer.echo(format_metrics(metrics))
@@ -92,8 +102,11 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Priors drawn uniformly within the bounds around the true poses (paper section 5.1)."""
         from stella.datasets import make_dataset_priors
+        from stella.io import check_writable
 
         _check_range("--sigma-pos-m", sigma_pos_m, 0.0, None)
         _check_range("--sigma-att-deg", sigma_att_deg, 0.0, None)
+        _check_range("--seed", seed, 0, None)
+        check_writable(out, "--out")
         n = make_dataset_priors(dataset, out, sigma_pos_m, sigma_att_deg, seed)
         typer.echo(f"{n} priors -> {out}")

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from stella.errors import InputError
 from stella.geometry import Camera, matrix_to_quaternion
 from stella.io import atomic_write_json, atomic_write_table, build_manifest
 from stella.io.dataset import Dataset
@@ -43,6 +44,10 @@ def read_gt_ellipses(dataset: str | Path) -> tuple[np.ndarray, np.ndarray, np.nd
     return Dataset(dataset).gt_ellipses()
 
 
+#: Most detections :func:`simulate_dataset_detections` draws (~0.5 GB of working memory).
+MAX_SIMULATED_DETECTIONS = 10_000_000
+
+
 def simulate_dataset_detections(dataset: str | Path, out: str | Path, noise: DetectionNoise, seed: int) -> int:
     """Write ``detections.parquet`` for every image of a dataset from its ground truth.
 
@@ -53,6 +58,11 @@ def simulate_dataset_detections(dataset: str | Path, out: str | Path, noise: Det
     image_ids = folder.poses.image_id
     camera = folder.camera
     gt_image, gt_crater, gt = folder.gt_ellipses()
+    expected = (1.0 - noise.miss_fraction) * gt_image.size / max(1.0 - noise.outlier_fraction, 1e-300)
+    if expected > MAX_SIMULATED_DETECTIONS:
+        raise InputError(f"--outlier-fraction, {noise.outlier_fraction!r}: would draw about {expected:.3g} detections "
+                         f"for the {gt_image.size} ground-truth craters of {folder.path('gt_ellipses.parquet')} "
+                         f"(at most {MAX_SIMULATED_DETECTIONS:,}); use a smaller fraction")
     rng = np.random.default_rng(seed)
     order = np.argsort(gt_image, kind="stable")
     gt_image, gt_crater, gt = gt_image[order], gt_crater[order], gt[order]

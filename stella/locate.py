@@ -42,6 +42,16 @@ class LocateConfig:
     rematch_iterations: int = 1  # re-identify at the PnC pose and solve again (0: the paper's single pass)
     rematch_scale: float = 2.5   # re-match within min(epsilon, rematch_scale * median residual)
 
+    def validate(self) -> None:
+        from stella.errors import ConfigError
+
+        for name, value, ok, problem in (
+                ("rematch_iterations", self.rematch_iterations, 0 <= self.rematch_iterations <= 100, "must lie in [0, 100]"),
+                ("rematch_scale", self.rematch_scale, 0 < self.rematch_scale < 1e6, "must be positive"),
+                ("min_axis_px", self.min_axis_px, 0 <= self.min_axis_px < 1e6, "must be >= 0")):
+            if not ok:
+                raise ConfigError(f"field '{name}', value {value!r}: {problem}")
+
 
 def _sub_catalogue(index, prior: PosePrior, camera: Camera, config: LocateConfig) -> CraterSet:
     # The pose search bounds each rotation-vector component by sigma_att, i.e. angles up to

@@ -100,7 +100,7 @@ def test_masks_command_names_a_corrupt_image_and_preview_draws(smoke, tmp_path):
     result = runner.invoke(make_app(), ["masks", "--dataset", str(copy), "--catalogue", str(out / "catalogue.parquet"),
                                         "--set", "min_b_px=1.0"], env=env)
     assert result.exit_code == 0, result.output
-    assert "000001.png: not a readable image; image skipped" in result.output
+    assert "000001.png: not a PNG file (no PNG signature); image skipped" in result.output and "libpng" not in result.output
     coco = json.loads((copy / "annotations.json").read_text())
     assert [im["id"] for im in coco["images"]] == [0, 2, 3]
     # The same ground truth as the dataset's own for the images in both.

@@ -242,7 +242,7 @@ def test_pose_looking_at_the_sky_has_no_annotations(tmp_path, scene):
     assert read_table(tmp_path / "gt_ellipses.parquet").num_rows == 0
 
 
-def test_missing_or_corrupt_external_images_are_named_and_skipped(tmp_path, scene):
+def test_missing_or_corrupt_external_images_are_named_and_skipped(tmp_path, scene, capfd):
     images = tmp_path / "images"
     images.mkdir()
     cv2.imwrite(str(images / "000001.png"), np.full((128, 128), 90, np.uint8))
@@ -255,9 +255,10 @@ def test_missing_or_corrupt_external_images_are_named_and_skipped(tmp_path, scen
     result = write_ground_truth(tmp_path, poses, scene.camera, scene_catalogue(scene), NO_FILTERS,
                                 images_dir=images, progress=False, warn=messages.append)
     assert sorted(result.skipped_images) == [2, 3, 4]
-    assert any("000002.png" in m and "not a readable image" in m for m in messages)
+    assert any("000002.png" in m and "truncated PNG" in m for m in messages)
     assert any("000003.png" in m and "missing" in m for m in messages)
     assert any("000004.png" in m and "64x64" in m for m in messages)
     coco = json.loads((tmp_path / "annotations.json").read_text())
     assert [im["id"] for im in coco["images"]] == [1]
+    assert "libpng" not in capfd.readouterr().err  # the damaged PNG never reached libpng
     assert set(read_table(tmp_path / "gt_ellipses.parquet")["image_id"].to_pylist()) == {1}
