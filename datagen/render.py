@@ -746,6 +746,8 @@ def render_poses(poses: Any, camera: Camera, catalogue_path: str | None, out_dir
     camera_dict = camera.to_dict()
     images = Path(out_dir) / "images"
     images.mkdir(parents=True, exist_ok=True)
+    for leftover in images.glob(".*.png.*.tmp"):  # atomic writes of a killed run (never read, only litter)
+        leftover.unlink()
     tasks = []
     skipped = 0
     redrawn: dict[int, str] = {}
