@@ -13,8 +13,10 @@ the manifest when it is large). Configs (``configs/``):
 
 When ``catalogue.path`` is null the embedded synthetic world is used
 (:func:`datagen.terrain_sampling.synthetic_catalogue_path`, cached). Every step is resumable:
-poses are regenerated deterministically from the seed, existing images are kept (``--force``
-redraws them), and the ground truth is rewritten.
+poses are regenerated deterministically from the seed, an existing image is kept only when it was
+drawn from the same pose, camera, catalogue and render settings and is a whole PNG (else redrawn;
+``--force`` redraws all), images of poses no longer in the set are removed, and the ground truth
+is rewritten.
 """
 
 from __future__ import annotations
