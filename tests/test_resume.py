@@ -220,3 +220,18 @@ def test_kill_9_of_a_two_worker_locate_leaves_no_worker_and_the_rerun_equals_an_
         x, y = a[name].to_numpy(zero_copy_only=False), b[name].to_numpy(zero_copy_only=False)
         assert np.array_equal(x, y) if x.dtype == object else np.array_equal(x, y, equal_nan=True), name
     assert not (tmp_path / "killed.parquet.parts").exists()
+
+
+def test_a_dem_without_a_catalogue_is_rendered_not_ignored():
+    """``datagen render --dem X`` without ``--catalogue``: the DEM's terrain, not the bare sphere."""
+    from catalogue_tools.dem import EMBEDDED_DEM_NAME, resolve_dem
+    from datagen.render import _base_terrain, terrain_identity
+    from datagen.terrain_sampling import FlatSphere
+
+    terrain = _base_terrain(None, EMBEDDED_DEM_NAME)
+    assert not isinstance(terrain, FlatSphere) and isinstance(_base_terrain(None, None), FlatSphere)
+    lat, lon = np.array([0.0, 20.0, -45.0]), np.array([0.0, 100.0, -150.0])
+    heights = terrain.height_m(lat, lon)
+    np.testing.assert_allclose(heights, resolve_dem(EMBEDDED_DEM_NAME).height_m(lat, lon))
+    assert np.ptp(heights) > 100.0  # real relief (LOLA), not a sphere
+    assert terrain_identity(None, EMBEDDED_DEM_NAME) != terrain_identity(None, None)  # and it is in the fingerprint
