@@ -13,8 +13,10 @@ the manifest when it is large). Configs (``configs/``):
 
 When ``catalogue.path`` is null the embedded synthetic world is used
 (:func:`datagen.terrain_sampling.synthetic_catalogue_path`, cached). Every step is resumable:
-poses are regenerated deterministically from the seed, existing images are kept (``--force``
-redraws them), and the ground truth is rewritten.
+poses are regenerated deterministically from the seed, an existing image is kept only when it was
+drawn from the same pose, camera, catalogue and render settings and is a whole PNG (else redrawn;
+``--force`` redraws all), images of poses no longer in the set are removed, and the ground truth
+is rewritten.
 """
 
 from __future__ import annotations
@@ -27,7 +29,6 @@ from typing import Any, Literal, Sequence
 
 import numpy as np
 import pyarrow as pa
-import yaml
 
 from datagen.masks import MaskConfig, read_catalogue_view, write_ground_truth
 from datagen.random_poses import RandomPoseConfig, sample_random_poses
@@ -36,7 +37,7 @@ from datagen.terrain_sampling import SyntheticWorldConfig, load_terrain, synthet
 from stella.config import load_config, to_mapping
 from stella.errors import ConfigError, InputError
 from stella.geometry import Camera
-from stella.io import atomic_write_bytes, atomic_write_json, atomic_write_table, build_manifest
+from stella.io import atomic_write_bytes, atomic_write_json, atomic_write_table, build_manifest, check_writable
 from stella.io.readers import poses_from_table, read_camera, read_poses
 
 #: Catalogues larger than this are referenced by path in the manifest instead of copied.
@@ -53,9 +54,9 @@ class CameraSpec:
 
     def validate(self) -> None:
         if self.width_px <= 0 or self.height_px <= 0:
-            raise ConfigError(f"field 'camera.width_px/height_px' value {self.width_px}x{self.height_px}: must be positive")
+            raise ConfigError(f"field 'camera.width_px/height_px', value {self.width_px}x{self.height_px}: must be positive")
         if not 0 < self.fov_deg < 180:
-            raise ConfigError(f"field 'camera.fov_deg' value {self.fov_deg!r}: must lie in (0, 180)")
+            raise ConfigError(f"field 'camera.fov_deg', value {self.fov_deg!r}: must lie in (0, 180)")
 
 
 @dataclass(frozen=True)
@@ -70,9 +71,9 @@ class PoseSource:
 
     def validate(self) -> None:
         if self.count < 0:
-            raise ConfigError(f"field 'poses.count' value {self.count!r}: must be >= 0")
+            raise ConfigError(f"field 'poses.count', value {self.count!r}: must be >= 0")
         if self.source == "orbit" and not self.orbit_config:
-            raise ConfigError("field 'poses.orbit_config' value None: source 'orbit' needs a datagen orbit config")
+            raise ConfigError("field 'poses.orbit_config', value None: source 'orbit' needs a datagen orbit config")
         self.random.validate()
 
 
@@ -96,7 +97,7 @@ class SplitConfig:
     def validate(self) -> None:
         parts = (self.train, self.val, self.test)
         if any(p < 0 for p in parts) or abs(sum(parts) - 1.0) > 1e-9:
-            raise ConfigError(f"field 'split' value {list(parts)!r}: fractions must be >= 0 and sum to 1")
+            raise ConfigError(f"field 'split', value {list(parts)!r}: fractions must be >= 0 and sum to 1")
 
 
 @dataclass(frozen=True)
@@ -116,7 +117,7 @@ class DatasetConfig:
 
     def validate(self) -> None:
         if self.limit is not None and self.limit < 0:
-            raise ConfigError(f"field 'limit' value {self.limit!r}: must be >= 0")
+            raise ConfigError(f"field 'limit', value {self.limit!r}: must be >= 0")
         for part in (self.camera, self.poses, self.render, self.masks, self.split):
             part.validate()
 
@@ -139,20 +140,16 @@ def load_dataset_config(path: str | Path | None, overrides: Sequence[str] = ()) 
     """
     base = Path(path).resolve().parent if path is not None else None
     if path is not None and Path(path).is_file():
-        try:
-            raw = yaml.safe_load(Path(path).read_text(encoding="utf-8")) or {}
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
+        from stella.config import read_yaml_file
+
+        raw = read_yaml_file(path) or {}
         if isinstance(raw, dict) and "orbit" in raw and "schedule" in raw:
-            from stella.config import merge, parse_overrides
+            from stella.config import from_mapping, merge, parse_overrides
 
             data = {"name": Path(path).stem, "poses": {"source": "orbit", "orbit_config": str(Path(path).resolve())},
                     "split": {"train": 0.0, "val": 0.0, "test": 1.0}}
             data = merge(data, parse_overrides(overrides)) if overrides else data
-            from stella.config import from_mapping
-
-            config = from_mapping(DatasetConfig, data, source=str(path))
-            return config
+            return from_mapping(DatasetConfig, data, source=str(path))
     try:
         config = load_config(DatasetConfig, path, overrides)
     except ConfigError as exc:
@@ -184,11 +181,39 @@ def orbit_poses(config: DatasetConfig, out: Path, progress: bool) -> tuple[pa.Ta
     orbit_path = Path(config.poses.orbit_config)
     orbit_config = load_orbit_config(orbit_path)
     orbit_dir = out / "orbit"
-    if not (orbit_dir / "manifest.json").is_file():
+    if not _orbit_folder_matches(orbit_dir, orbit_config):  # absent, or made from another orbit config
         run_orbit(orbit_config, orbit_dir, config_path=orbit_path, progress=progress)
     poses = read_poses(orbit_dir / "poses.parquet")
     camera = read_camera(orbit_dir / "camera.json")
     return poses.table, camera, {"orbit_config": str(orbit_path), "orbit_folder": str(orbit_dir)}
+
+
+def _orbit_folder_matches(orbit_dir: Path, orbit_config: Any) -> bool:
+    """Whether ``orbit_dir`` holds a complete ``datagen orbit`` run of exactly ``orbit_config``."""
+    import json
+
+    from stella.io import read_json
+
+    manifest_path = orbit_dir / "manifest.json"
+    if not manifest_path.is_file():
+        return False
+    try:
+        recorded = read_json(manifest_path).get("config")
+    except (InputError, AttributeError):
+        return False
+    return recorded == json.loads(json.dumps(to_mapping(orbit_config)))
+
+
+def remove_stale_images(images_dir: Path, image_ids: np.ndarray) -> list[Path]:
+    """Delete ``images/NNNNNN.png`` files whose id is not a pose of the dataset (left by an earlier run)."""
+    keep = {f"{int(i):06d}.png" for i in image_ids}
+    removed = []
+    if images_dir.is_dir():
+        for path in sorted(images_dir.glob("*.png")):
+            if path.stem.isdigit() and path.name not in keep:
+                path.unlink()
+                removed.append(path)
+    return removed
 
 
 def build_dataset(config: DatasetConfig, out_dir: str | Path, workers: int = 1, force: bool = False,
@@ -213,10 +238,12 @@ def build_dataset(config: DatasetConfig, out_dir: str | Path, workers: int = 1, 
         executor = "ray"
     started = time.perf_counter()
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    check_writable(out, "--out", kind="dir")
+    if config.catalogue.dem is not None and not Path(config.catalogue.dem).is_file():
+        raise InputError(f"{config.catalogue.dem}: DEM file not found (config field 'catalogue.dem')")
     timings: dict[str, float] = {}
 
-    # Catalogue.
+    # Catalogue: checked where the user keeps it (errors name that file), then copied.
     t0 = time.perf_counter()
     if config.catalogue.path is not None:
         catalogue_path = Path(config.catalogue.path)
@@ -226,6 +253,8 @@ def build_dataset(config: DatasetConfig, out_dir: str | Path, workers: int = 1, 
     else:
         catalogue_path = synthetic_catalogue_path(config.catalogue.synthetic, progress=progress)
         catalogue_origin = f"synthetic world {to_mapping(config.catalogue.synthetic)} (cached at {catalogue_path})"
+    catalogue, _ = read_catalogue_view(catalogue_path)
+    out.mkdir(parents=True, exist_ok=True)
     if catalogue_path.stat().st_size <= COPY_CATALOGUE_MAX_BYTES:
         local = out / "catalogue.parquet"
         if catalogue_path.resolve() != local.resolve():
@@ -236,7 +265,6 @@ def build_dataset(config: DatasetConfig, out_dir: str | Path, workers: int = 1, 
         catalogue_used = local
     else:
         catalogue_used = catalogue_path
-    catalogue, _ = read_catalogue_view(catalogue_used)
     timings["catalogue_s"] = time.perf_counter() - t0
 
     # Poses and camera.
@@ -256,7 +284,8 @@ def build_dataset(config: DatasetConfig, out_dir: str | Path, workers: int = 1, 
     atomic_write_json(out / "camera.json", camera.to_dict())
     timings["poses_s"] = time.perf_counter() - t0
 
-    # Images.
+    # Images: drop those of poses this run does not have, redraw those made from other inputs.
+    stale = remove_stale_images(out / "images", poses.image_id)
     render_result = render_poses(poses, camera, str(catalogue_used), str(out), config.render, force=force,
                                  workers=workers, executor=executor, ray_address=ray_address, dem=config.catalogue.dem,
                                  progress=progress)
@@ -281,6 +310,7 @@ def build_dataset(config: DatasetConfig, out_dir: str | Path, workers: int = 1, 
         inputs={"config": config_path} if config_path is not None else None,
         counts={"images": len(poses), "rendered": render_result.rendered,
                 "kept_existing_images": render_result.skipped_existing, "render_failed": len(render_result.failed),
+                "redrawn_existing_images": len(render_result.redrawn), "removed_stale_images": len(stale),
                 "annotated_images": masks.n_images, "annotations": masks.n_annotations,
                 "split": {k: len(v) for k, v in split.items()}},
         catalogue={"origin": catalogue_origin, "path": str(catalogue_used), "craters": len(catalogue)},

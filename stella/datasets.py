@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from stella.errors import InputError
 from stella.geometry import Camera, matrix_to_quaternion
 from stella.io import atomic_write_json, atomic_write_table, build_manifest
 from stella.io.dataset import Dataset
@@ -14,11 +15,13 @@ from stella.io.readers import read_poses as read_pose_set
 from stella.simulate import DetectionNoise, draw_prior, simulate_detections
 
 
-def _dataset_file(dataset: str | Path, name: str) -> Path:
+def poses_file(dataset: str | Path) -> Path:
+    """The pose table a user named: ``dataset`` itself when it is a file (any name), else the
+    folder's ``poses.parquet``. The file named is the file read, and the one a manifest records."""
     dataset = Path(dataset)
-    if dataset.is_file() and dataset.name == name:
+    if dataset.is_file():
         return dataset
-    return Dataset(dataset).path(name)
+    return Dataset(dataset).path("poses.parquet")
 
 
 def read_poses(dataset: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -27,7 +30,7 @@ def read_poses(dataset: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     ``dataset`` is the folder, or a poses table itself (any file name).
     """
     path = Path(dataset)
-    poses = read_pose_set(path) if path.is_file() and path.suffix == ".parquet" else Dataset(path).poses
+    poses = read_pose_set(path) if path.is_file() else Dataset(path).poses
     return poses.image_id, poses.position_moon, poses.R_moon_from_cam
 
 
@@ -41,6 +44,10 @@ def read_gt_ellipses(dataset: str | Path) -> tuple[np.ndarray, np.ndarray, np.nd
     return Dataset(dataset).gt_ellipses()
 
 
+#: Most detections :func:`simulate_dataset_detections` draws (~0.5 GB of working memory).
+MAX_SIMULATED_DETECTIONS = 10_000_000
+
+
 def simulate_dataset_detections(dataset: str | Path, out: str | Path, noise: DetectionNoise, seed: int) -> int:
     """Write ``detections.parquet`` for every image of a dataset from its ground truth.
 
@@ -51,6 +58,11 @@ def simulate_dataset_detections(dataset: str | Path, out: str | Path, noise: Det
     image_ids = folder.poses.image_id
     camera = folder.camera
     gt_image, gt_crater, gt = folder.gt_ellipses()
+    expected = (1.0 - noise.miss_fraction) * gt_image.size / max(1.0 - noise.outlier_fraction, 1e-300)
+    if expected > MAX_SIMULATED_DETECTIONS:
+        raise InputError(f"--outlier-fraction, {noise.outlier_fraction!r}: would draw about {expected:.3g} detections "
+                         f"for the {gt_image.size} ground-truth craters of {folder.path('gt_ellipses.parquet')} "
+                         f"(at most {MAX_SIMULATED_DETECTIONS:,}); use a smaller fraction")
     rng = np.random.default_rng(seed)
     order = np.argsort(gt_image, kind="stable")
     gt_image, gt_crater, gt = gt_image[order], gt_crater[order], gt[order]
@@ -95,6 +107,6 @@ def make_dataset_priors(dataset: str | Path, out: str | Path, sigma_pos_m: float
     atomic_write_json(out.with_name(out.stem + ".manifest.json"),
                       build_manifest("stella make-priors", config={"sigma_pos_m": sigma_pos_m,
                                                                     "sigma_att_deg": sigma_att_deg},
-                                     seeds={"seed": seed}, inputs={"poses": _dataset_file(dataset, "poses.parquet")},
+                                     seeds={"seed": seed}, inputs={"poses": poses_file(dataset)},
                                      counts={"priors": len(priors)}))
     return len(priors)

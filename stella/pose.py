@@ -71,14 +71,14 @@ class PoseConfig:
         from stella.errors import ConfigError
 
         if self.tukey_c <= 0:
-            raise ConfigError(f"field 'pose.tukey_c' value {self.tukey_c!r} must be positive")
+            raise ConfigError(f"field 'pose.tukey_c', value {self.tukey_c!r} must be positive")
         if self.prior not in ("map", "box"):
-            raise ConfigError(f"field 'pose.prior' value {self.prior!r} is not one of 'map', 'box'")
+            raise ConfigError(f"field 'pose.prior', value {self.prior!r} is not one of 'map', 'box'")
         for name in ("prior_att_sigma_factor", "prior_pos_sigma_factor", "min_sigma_px"):
             if not getattr(self, name) > 0:
-                raise ConfigError(f"field 'pose.{name}' value {getattr(self, name)!r} must be positive")
+                raise ConfigError(f"field 'pose.{name}', value {getattr(self, name)!r} must be positive")
         if self.sigma_px is not None and not self.sigma_px > 0:
-            raise ConfigError(f"field 'pose.sigma_px' value {self.sigma_px!r} must be positive")
+            raise ConfigError(f"field 'pose.sigma_px', value {self.sigma_px!r} must be positive")
 
 
 @dataclasses.dataclass(frozen=True)
