@@ -89,10 +89,12 @@ def detect_command(
     """Crater detection: masks of a checkpoint's Mask R-CNN -> ellipses (detections.parquet)."""
     from stella.detect import detect_images, images_of_dataset, images_of_folder
     from stella.errors import InputError
+    from stella.io import check_writable
     from stella.io.dataset import Dataset
 
     if (dataset is None) == (images is None):
         raise InputError("--dataset / --images: give exactly one of them")
+    check_writable(out, "--out", "file")
     if device not in ("cpu", "cuda"):
         raise InputError(f"--device, value {device!r}: expected cpu or cuda")
     if device == "cuda":
@@ -135,10 +137,12 @@ def evaluate_command(
     """A detector judged end to end: detect -> priors -> locate -> OD -> metrics -> report."""
     from stella.errors import InputError
     from stella.evaluate import evaluate, load_evaluate_config
+    from stella.io import check_writable
     from stella.report import format_pose_table
 
     if device not in ("cpu", "cuda"):
         raise InputError(f"--device, value {device!r}: expected cpu or cuda")
+    check_writable(out, "--out", "dir")
     resolved = load_evaluate_config(config, overrides or ())
     result = evaluate(out, detector, resolved, dataset_dir=dataset, orbit_days=orbit_days, catalogue=catalogue,
                       workers=workers, executor=executor, ray_address=ray_address, device=device,

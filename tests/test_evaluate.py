@@ -208,3 +208,23 @@ def test_the_pose_table_formatter_names_every_method_in_order():
     assert [line.split()[0] for line in text.splitlines()[1:]] == method_order(names)
     assert re.search(r"core\s+2/4\s+50\.0", text)
     assert np.isfinite(float(text.splitlines()[1].split()[4]))
+
+
+@pytest.mark.parametrize("command", ["evaluate", "detect", "train-cda", "train-export"])
+def test_an_unwritable_out_is_refused_before_any_work(command, smoke, tmp_path, capsys):
+    from stella.cli import app as stella_app
+    from training.cli import app as train_app
+
+    dataset, checkpoint = smoke
+    blocker = tmp_path / "a-file"
+    blocker.write_text("x")
+    out = blocker / "run"  # under a regular file
+    app, argv = {
+        "evaluate": (stella_app, ["evaluate", "--detector", "simulated", "--dataset", dataset, "--out", out]),
+        "detect": (stella_app, ["detect", "--checkpoint", checkpoint, "--dataset", dataset, "--out", out]),
+        "train-cda": (train_app, ["cda", "--dataset", dataset, "--out", out]),
+        "train-export": (train_app, ["export", "--checkpoint", checkpoint, "--out", out]),
+    }[command]
+    code, _, err = _run(app, argv, capsys)
+    assert code == 2 and err.count("error:") == 1 and "is a file, not a folder" in err, err
+    assert blocker.read_text() == "x"

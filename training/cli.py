@@ -32,11 +32,13 @@ def cda_command(
 ) -> None:
     """Train the crater Mask R-CNN; the checkpoint of best validation F1 is best.pt."""
     from stella.errors import InputError
+    from stella.io import check_writable
     from training.config import load_train_config
     from training.train import train_cda
 
     if device not in ("cpu", "cuda"):
         raise InputError(f"--device, value {device!r}: expected cpu or cuda")
+    check_writable(out, "--out", "dir")
     resolved = load_train_config(config, overrides or ())
     result = train_cda(dataset, out, resolved, resume=resume, device=device, progress=progress)
     best = result.best
@@ -61,8 +63,10 @@ def evaluate_command(
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """The paper's Table 3 for a checkpoint on a dataset split, with F1 by solar angle and crater size."""
+    from stella.io import check_writable
     from training.evaluation import evaluate_checkpoint, format_table3
 
+    check_writable(out, "--out", "file")
     report = evaluate_checkpoint(checkpoint, dataset, split=split, out=out, threshold=threshold, limit=limit,
                                  device=device, progress=progress)
     typer.echo(format_table3(report))
@@ -80,9 +84,10 @@ def export_command(
     """Keep only what inference needs, in half precision (the shipped checkpoints/ files), with a model card."""
     import json
 
-    from stella.io import atomic_write_text
+    from stella.io import atomic_write_text, check_writable
     from training.checkpoint import export_checkpoint, model_card
 
+    check_writable(out, "--out", "file")
     path = export_checkpoint(checkpoint, out)
     typer.echo(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
     if card:
