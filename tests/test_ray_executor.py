@@ -53,3 +53,23 @@ def test_ray_renders_masks_and_locates_a_smoke_dataset_like_the_process_pool(tmp
     assert pq.read_table(tmp_path / "ray" / "gt_ellipses.parquet").num_rows > 0
     assert a.num_rows == 3
     shutil.rmtree(tmp_path)
+
+
+def test_ray_carries_stella_evaluate_with_the_same_results_as_the_process_pool(tmp_path, local_ray):
+    from datagen.dataset import build_dataset, load_dataset_config
+    from stella.evaluate import evaluate, load_evaluate_config
+
+    config = load_dataset_config(CONFIGS / "smoke.yaml", ["poses.count=4"])
+    build_dataset(config, tmp_path / "data", workers=1, progress=False)
+    settings = load_evaluate_config(CONFIGS / "evaluate.yaml")
+    runs = {}
+    for executor in ("process", "ray"):
+        runs[executor] = evaluate(tmp_path / executor, "simulated", settings, dataset_dir=tmp_path / "data", workers=2,
+                                  executor=executor, progress=False, echo=lambda _: None)
+    import pyarrow.parquet as pq
+
+    a, b = (pq.read_table(tmp_path / run / "estimates.parquet").drop_columns(["runtime_s"]) for run in ("process", "ray"))
+    assert a.num_rows == 4 * 9  # core and core-3..10 for each image
+    assert repr(a.to_pydict()) == repr(b.to_pydict())
+    strip = {m: {k: v for k, v in values.items() if k != "runtime_s"} for m, values in runs["process"].metrics.items()}
+    assert strip == {m: {k: v for k, v in values.items() if k != "runtime_s"} for m, values in runs["ray"].metrics.items()}
