@@ -341,7 +341,8 @@ def evaluate(run_dir: str | Path, detector: str, config: EvaluateConfig, dataset
                 raise InputError(f"{checkpoint}: the detector found no crater in {result.n_images} images of "
                                  f"{dataset.root} at threshold {result.threshold:.2f}")
             evaluate_checkpoint(checkpoint, dataset.root, split="all", out=cda_metrics,
-                                threshold=result.threshold, device=device, progress=progress)
+                                threshold=result.threshold, device=device, progress=progress, workers=workers,
+                                executor=executor, ray_address=ray_address)
 
         if log.run("detect", key, [detections, cda_metrics], work, echo):
             ran.append("detect")

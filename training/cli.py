@@ -60,6 +60,7 @@ def evaluate_command(
                                                                          "the best-F1 one."),
     limit: Optional[int] = typer.Option(None, "--limit", help="Evaluate at most this many images of the split."),
     device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
+    workers: int = typer.Option(1, "--workers", help="Worker processes (each one torch thread)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """The paper's Table 3 for a checkpoint on a dataset split, with F1 by solar angle and crater size."""
@@ -68,7 +69,7 @@ def evaluate_command(
 
     check_writable(out, "--out", "file")
     report = evaluate_checkpoint(checkpoint, dataset, split=split, out=out, threshold=threshold, limit=limit,
-                                 device=device, progress=progress)
+                                 device=device, progress=progress, workers=workers)
     typer.echo(format_table3(report))
     typer.echo(f"wrote {out}")
 

@@ -15,7 +15,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from stella.errors import InputError
 from stella.io import atomic_write_json, build_manifest
@@ -47,9 +46,62 @@ def _prf(tp: int, pred: int, gt: int) -> tuple[float, float, float]:
     return precision, recall, f1
 
 
+_WORKER: dict = {}
+
+
+def _init_evaluator(checkpoint: str, dataset_dir: str, device: str, threads: int | None) -> None:
+    """Runner ``init``: the detector and the dataset's annotations, once per worker."""
+    import torch
+
+    from training.checkpoint import load_detector
+    from training.data import annotations_by_image
+
+    if threads is not None:
+        torch.set_num_threads(int(threads))
+    dataset = Dataset(dataset_dir)
+    _WORKER.update(model=load_detector(checkpoint, device=device)[0], device=device, dataset=dataset,
+                   annotations=annotations_by_image(dataset))
+
+
+def _evaluate_image(image_id: int) -> dict:
+    """Runner ``task``: predictions of one image matched to its ground truth (all scores >= 0.05)."""
+    from stella.ellipse_fit import ellipse_from_mask
+    from training.data import load_image
+
+    dataset = _WORKER["dataset"]
+    path = dataset.image_path(int(image_id))
+    if not path.is_file():
+        raise InputError(f"{path}: image not found (the dataset has no rendered image {int(image_id)})")
+    image = load_image(path)
+    anns = _WORKER["annotations"].get(int(image_id), [])
+    rles = []
+    for ann in anns:
+        seg = dict(ann["segmentation"])
+        if isinstance(seg["counts"], str):
+            seg["counts"] = seg["counts"].encode("ascii")
+        rles.append(seg)
+    t0 = time.perf_counter()
+    prediction = predict(_WORKER["model"], [image], device=_WORKER["device"])[0]
+    seconds = time.perf_counter() - t0
+    _, matched = match_image(prediction, rles, 0.5)
+    gt_ell = np.array([[a["ellipse"][k] for k in ("x_px", "y_px", "a_px", "b_px", "theta_rad")]
+                       if "ellipse" in a else [np.nan] * 5 for a in anns]).reshape(-1, 5)
+    # Ellipses of the matched predictions (fitted once; the threshold is applied later).
+    fits = np.full((prediction.scores.size, 5), np.nan)
+    for d in np.flatnonzero(matched >= 0):
+        x0, y0, mask = local_mask(prediction.mask_probs[d], prediction.boxes[d], prediction.image_size)
+        fit = ellipse_from_mask(mask, x0, y0)
+        if fit is not None:
+            fits[d] = fit
+    return {"image_id": int(image_id), "scores": prediction.scores, "matched": matched, "gt": gt_ell,
+            "fits": fits, "n_gt": len(rles), "seconds": seconds}
+
+
 def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: str = "test",
                         out: str | Path | None = None, threshold: float | None = None, limit: int | None = None,
-                        device: str = "cpu", progress: bool = True, thresholds=DEFAULT_THRESHOLDS) -> dict:
+                        device: str = "cpu", progress: bool = True, thresholds=DEFAULT_THRESHOLDS,
+                        workers: int = 1, executor: str = "process", ray_address: str | None = None,
+                        threads: int | None = 1) -> dict:
     """Evaluate a detector checkpoint on a dataset split; returns (and writes) the report dict.
 
     Parameters
@@ -59,54 +111,32 @@ def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: 
     split : ``train``, ``val``, ``test`` or ``all``.
     threshold : report at this confidence; None: the threshold of best F1 on this split.
     limit : at most this many images (evenly over the split).
+    workers, executor, ray_address : :func:`stella.io.runner.run_items` (one torch thread each).
     """
-    from stella.ellipse_fit import ellipse_from_mask
-    from training.checkpoint import load_detector
-    from training.data import annotations_by_image, load_image
+    from stella.io.runner import run_items
+    from training.checkpoint import load_checkpoint
     from training.train import pick_validation_ids
 
     started = time.perf_counter()
     dataset = Dataset(dataset_dir)
     dataset.require("annotations.json")
-    model, ckpt = load_detector(checkpoint, device=device)
+    ckpt = load_checkpoint(checkpoint)
     ids = pick_validation_ids(dataset, split, limit)
-    by_image = annotations_by_image(dataset)
     poses = dataset.poses
     solar = {}
     if "solar_angle_deg" in poses.table.column_names:
         values = poses.table.column("solar_angle_deg").to_numpy(zero_copy_only=False)
         solar = {int(i): float(v) for i, v in zip(poses.image_id, values)}
+    records = run_items([int(i) for i in ids], _evaluate_image, init=_init_evaluator,
+                        init_args=(str(checkpoint), str(dataset.root), device, threads), workers=workers,
+                        executor=executor, ray_address=ray_address, chunk_size=4,
+                        progress="evaluate" if progress else None, unit="image")
     accumulator = SweepAccumulator(np.asarray(thresholds, dtype=float))
-    records = []
     infer_s = 0.0
-    for image_id in tqdm(ids, desc="evaluate", unit="image", disable=not progress):
-        path = dataset.image_path(int(image_id))
-        if not path.is_file():
-            raise InputError(f"{path}: image not found (the dataset has no rendered image {int(image_id)})")
-        image = load_image(path)
-        anns = by_image.get(int(image_id), [])
-        rles = []
-        for ann in anns:
-            seg = dict(ann["segmentation"])
-            if isinstance(seg["counts"], str):
-                seg["counts"] = seg["counts"].encode("ascii")
-            rles.append(seg)
-        t0 = time.perf_counter()
-        prediction = predict(model, [image], device=device)[0]
-        infer_s += time.perf_counter() - t0
-        iou, matched = match_image(prediction, rles, 0.5)
-        accumulator.add(prediction.scores, matched >= 0, len(rles))
-        gt_ell = np.array([[a["ellipse"][k] for k in ("x_px", "y_px", "a_px", "b_px", "theta_rad")]
-                           if "ellipse" in a else [np.nan] * 5 for a in anns]).reshape(-1, 5)
-        # Ellipses of the matched predictions (fitted once; the threshold is applied later).
-        fits = np.full((prediction.scores.size, 5), np.nan)
-        for d in np.flatnonzero(matched >= 0):
-            x0, y0, mask = local_mask(prediction.mask_probs[d], prediction.boxes[d], prediction.image_size)
-            fit = ellipse_from_mask(mask, x0, y0)
-            if fit is not None:
-                fits[d] = fit
-        records.append({"image_id": int(image_id), "scores": prediction.scores, "matched": matched,
-                        "gt": gt_ell, "fits": fits, "solar_angle_deg": solar.get(int(image_id), float("nan"))})
+    for record in records:
+        accumulator.add(record["scores"], record["matched"] >= 0, record["n_gt"])
+        record["solar_angle_deg"] = solar.get(record["image_id"], float("nan"))
+        infer_s += record["seconds"]
     if not records:
         raise InputError(f"{dataset.root}: split '{split}' has no images to evaluate")
     best = accumulator.best()
