@@ -117,6 +117,8 @@ def model_card(checkpoint_path: str | Path, run_dir: str | Path | None = None, t
     manifest = {}
     if run_dir is not None and (Path(run_dir) / "manifest.json").is_file():
         manifest = json.loads((Path(run_dir) / "manifest.json").read_text())
+    if run_dir is not None and (Path(run_dir) / "history.json").is_file():  # the whole run, past the chosen epoch
+        history = json.loads((Path(run_dir) / "history.json").read_text())
     train_s = sum(h.get("train_s", 0.0) for h in history)
     hardware = hardware or (f"{platform.machine()} CPU, {os.cpu_count()} cores, torch threads "
                             f"{config.get('threads')}")
@@ -131,7 +133,8 @@ def model_card(checkpoint_path: str | Path, run_dir: str | Path | None = None, t
              f"| training images / samples per epoch | {(manifest.get('counts') or {}).get('train_images', '?')} / "
              f"{(manifest.get('counts') or {}).get('samples_per_epoch', '?')} "
              f"({(config.get('data') or {}).get('crop_px')} px crops) |",
-             f"| epochs run / chosen epoch (best validation F1) | {len(history)} / {checkpoint['epoch'] + 1} |",
+             f"| epochs run / chosen epoch (best validation F1) | {len(history)} of {config.get('epochs')} / "
+             f"{checkpoint['epoch'] + 1} |",
              f"| hardware | {hardware} |",
              f"| training wall time | {train_s / 60:.1f} min of training steps, "
              f"{sum(h.get('val_s_per_image', 0) * (val.get('images') or 0) for h in history) / 60:.1f} min of "

@@ -92,7 +92,8 @@ def export_command(
     path = export_checkpoint(checkpoint, out)
     typer.echo(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
     if card:
-        tests = {Path(p).stem: json.loads(Path(p).read_text())["table3"] for p in (test_metrics or [])}
+        tests = {(Path(p).parent.name if Path(p).stem == "cda_metrics" else Path(p).stem):
+                 json.loads(Path(p).read_text())["table3"] for p in (test_metrics or [])}
         card_path = atomic_write_text(path.with_suffix(".md"), model_card(path, Path(checkpoint).parent, tests))
         typer.echo(f"wrote {card_path}")
 
