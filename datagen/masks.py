@@ -306,19 +306,15 @@ def check_image_file(path: Path, camera: Camera) -> str | None:
     """None if ``path`` is a readable greyscale image of the camera's size, else the problem (one line)."""
     import cv2
 
-    from stella.io.png import PngProblem, png_info
+    from stella.io.png import png_size_problem
 
     if not path.is_file():
         return "missing"
     if path.suffix.lower() == ".png":
-        try:  # structure first: a damaged PNG never reaches libpng, which would print its own error line
-            info = png_info(path)
-        except PngProblem as exc:
-            return str(exc)
-        except OSError as exc:
-            return f"unreadable ({exc.strerror})"
-        if (info.width_px, info.height_px) != (camera.width_px, camera.height_px):
-            return f"size {info.width_px}x{info.height_px} px, camera.json says {camera.width_px}x{camera.height_px}"
+        # Structure first: a damaged PNG never reaches libpng, which would print its own error line.
+        _, problem = png_size_problem(path, camera.width_px, camera.height_px)
+        if problem is not None:
+            return problem
     image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if image is None:
         return "not a readable image"

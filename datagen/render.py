@@ -667,16 +667,11 @@ def image_fingerprint(image_id: int, position_moon: Any, R_moon_from_cam: Any, s
 
 def existing_image_problem(path: Any, fingerprint: str, camera: Camera, bit_depth: int) -> str | None:
     """None when ``path`` is a whole PNG drawn from exactly these inputs, else why it cannot be kept."""
-    from stella.io.png import PngProblem, png_info
+    from stella.io.png import png_size_problem
 
-    try:
-        info = png_info(path)
-    except PngProblem as exc:
-        return str(exc)
-    except OSError as exc:
-        return f"unreadable ({exc.strerror})"
-    if (info.width_px, info.height_px) != (camera.width_px, camera.height_px):
-        return f"size {info.width_px}x{info.height_px} px, the camera is {camera.width_px}x{camera.height_px}"
+    info, problem = png_size_problem(path, camera.width_px, camera.height_px)
+    if problem is not None:
+        return problem
     if info.bit_depth != bit_depth or info.colour_type != 0:
         return f"{info.bit_depth}-bit colour type {info.colour_type}, the settings ask for {bit_depth}-bit greyscale"
     recorded = info.text.get(FINGERPRINT_KEY)

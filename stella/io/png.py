@@ -79,6 +79,19 @@ def png_info(source: str | os.PathLike | bytes) -> PngInfo:
     return PngInfo(int(width), int(height), int(bit_depth), int(colour_type), text)
 
 
+def png_size_problem(path: str | os.PathLike, width_px: int, height_px: int) -> tuple[PngInfo | None, str | None]:
+    """``(info, None)`` for a whole PNG of this size, else ``(info or None, why it cannot be used)`` (one line)."""
+    try:
+        info = png_info(path)
+    except PngProblem as exc:
+        return None, str(exc)
+    except OSError as exc:
+        return None, f"unreadable ({exc.strerror})"
+    if (info.width_px, info.height_px) != (width_px, height_px):
+        return info, f"size {info.width_px}x{info.height_px} px, the camera is {width_px}x{height_px}"
+    return info, None
+
+
 def with_text(png: bytes, key: str, value: str) -> bytes:
     """``png`` with a ``tEXt`` chunk ``key`` = ``value`` (Latin-1) inserted right after ``IHDR``."""
     if not png.startswith(SIGNATURE):

@@ -70,9 +70,16 @@ def _die_with_parent(parent_pid: int) -> None:
     threading.Thread(target=watch, name="stella-parent-watch", daemon=True).start()
 
 
-def _worker_boot(parent_pid: int, init: Callable[..., Any] | None, init_args: tuple) -> None:
-    """Pool initializer: fate-share with the parent, then the caller's ``init``."""
+def _worker_boot(parent_pid: int, packed_init: bytes) -> None:
+    """Pool initializer: fate-share with the parent, then the caller's ``init``.
+
+    ``init`` and its arguments arrive pickled inside ``packed_init`` and are unpickled only after
+    the fate-sharing is set up: unpickling them imports their modules (numpy, scipy, torch...),
+    which takes seconds on a busy machine, and a parent killed during those seconds must not
+    leave the worker running.
+    """
     _die_with_parent(parent_pid)
+    init, init_args = pickle.loads(packed_init)  # our own bytes, from the parent process
     if init is not None:
         init(*init_args)
 
@@ -163,7 +170,7 @@ def _run_process_pool(task, chunks, init, init_args, workers, on_done) -> None:
 
     context = mp.get_context("spawn")
     with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_worker_boot,
-                             initargs=(os.getpid(), init, tuple(init_args))) as pool:
+                             initargs=(os.getpid(), pickle.dumps((init, tuple(init_args))))) as pool:
         pending = {pool.submit(_run_chunk, task, chunk): index for index, chunk in chunks}
         try:
             while pending:
