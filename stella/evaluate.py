@@ -190,8 +190,8 @@ def _orbit_dataset(run_dir: Path, days: float, rendered: bool, workers: int, exe
         else:
             _ground_truth_only(config, folder, workers, executor, ray_address, progress)
 
-    log.run("dataset", key, outputs, work, echo)
-    return folder
+    ran = log.run("dataset", key, outputs, work, echo)
+    return folder, ran
 
 
 def _ground_truth_only(config, folder: Path, workers: int, executor: str, ray_address: str | None,
@@ -301,8 +301,10 @@ def evaluate(run_dir: str | Path, detector: str, config: EvaluateConfig, dataset
     if (dataset_dir is None) == (orbit_days is None):
         raise InputError("--dataset / --orbit-days: give exactly one of them")
     if orbit_days is not None:
-        dataset_dir = _orbit_dataset(run, float(orbit_days), not simulated, workers, executor, ray_address,
-                                     progress, log, echo)
+        dataset_dir, built = _orbit_dataset(run, float(orbit_days), not simulated, workers, executor, ray_address,
+                                            progress, log, echo)
+        if built:
+            ran.append("dataset")
     dataset = Dataset(dataset_dir)
     poses_path = dataset.require("poses.parquet")
     camera_path = dataset.require("camera.json")
