@@ -225,7 +225,8 @@ def plot_error_histograms(errors: dict, methods: list[str], path: Path) -> Path:
         axes[k].set_xscale("log")
         axes[k].set_xlabel(label)
     axes[0].set_ylabel("images")
-    axes[0].legend(fontsize=8)
+    if axes[0].get_legend_handles_labels()[0]:
+        axes[0].legend(fontsize=8)
     figure.suptitle("Error distributions")
     return _save(figure, path)
 
