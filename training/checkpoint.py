@@ -57,8 +57,10 @@ def checkpoint_config(checkpoint: dict[str, Any], source: str | Path = "checkpoi
 
 def make_checkpoint(model: torch.nn.Module, optimizer: torch.optim.Optimizer | None, scheduler: Any,
                     scaler: Any, epoch: int, config: TrainConfig, metrics: dict, threshold: float,
-                    dataset_hash: str | None, history: list | None = None) -> dict[str, Any]:
-    """The checkpoint dict (plain types and tensors only)."""
+                    dataset_hash: str | None, history: list | None = None,
+                    commit: str | None = None) -> dict[str, Any]:
+    """The checkpoint dict (plain types and tensors only); ``commit``: the code's commit when the run
+    started (default: the current one)."""
     module = model.module if hasattr(model, "module") else model
     return {
         "format": CHECKPOINT_FORMAT,
@@ -70,7 +72,7 @@ def make_checkpoint(model: torch.nn.Module, optimizer: torch.optim.Optimizer | N
         "config": to_mapping(config),
         "metrics": metrics,
         "threshold": float(threshold),
-        "commit": git_commit(),
+        "commit": commit if commit is not None else git_commit(),
         "dataset_manifest_sha256": dataset_hash,
         "history": history or [],
     }

@@ -22,7 +22,7 @@ from tqdm import tqdm
 
 from stella.config import to_mapping
 from stella.errors import InputError
-from stella.io import atomic_write_json, build_manifest
+from stella.io import atomic_write_json, build_manifest, git_commit
 from stella.io.dataset import Dataset
 from training import engine
 from training.checkpoint import load_checkpoint, make_checkpoint, save_checkpoint
@@ -102,6 +102,7 @@ def train_cda(dataset_dir: str | Path, out_dir: str | Path, config: TrainConfig,
     device : ``cpu`` or ``cuda``.
     """
     started = time.perf_counter()
+    commit = git_commit()  # the code this run trains with, recorded in every checkpoint
     rank, world = _distributed()
     dataset = Dataset(dataset_dir)
     _check_dataset(dataset)
@@ -193,7 +194,7 @@ def train_cda(dataset_dir: str | Path, out_dir: str | Path, config: TrainConfig,
                 best_f1, best_epoch, best_metrics = result.best["f1"], epoch, result.best
             checkpoint = make_checkpoint(model, optimizer, scheduler, scaler, epoch, config,
                                          {"val": result.best, "val_sweep": result.sweep}, result.best["threshold"],
-                                         dataset_hash, history)
+                                         dataset_hash, history, commit=commit)
             if is_best:
                 save_checkpoint(out / "best.pt", checkpoint)
             save_checkpoint(out / "last.pt", checkpoint)
