@@ -218,7 +218,7 @@ def remove_stale_images(images_dir: Path, image_ids: np.ndarray) -> list[Path]:
 
 def build_dataset(config: DatasetConfig, out_dir: str | Path, workers: int = 1, force: bool = False,
                   use_ray: bool = False, progress: bool = True, config_path: str | Path | None = None,
-                  executor: str = "process", ray_address: str | None = None) -> dict[str, Any]:
+                  executor: str = "process", ray_address: str | None = None, render: bool = True) -> dict[str, Any]:
     """Write the dataset folder of ``config`` to ``out_dir`` (CONVENTIONS.md) and its ``manifest.json``.
 
     Parameters
@@ -229,6 +229,8 @@ def build_dataset(config: DatasetConfig, out_dir: str | Path, workers: int = 1, 
         (``use_ray`` is ``executor="ray"``).
     force : redraw images that already exist.
     config_path : the YAML file, hashed into the manifest.
+    render : False writes poses, camera, catalogue and ground truth only (no images), for the
+        geometry-only evaluation; set ``masks.coco_masks: false`` as well to skip the COCO masks.
 
     Returns
     -------
@@ -285,11 +287,14 @@ def build_dataset(config: DatasetConfig, out_dir: str | Path, workers: int = 1, 
     timings["poses_s"] = time.perf_counter() - t0
 
     # Images: drop those of poses this run does not have, redraw those made from other inputs.
-    stale = remove_stale_images(out / "images", poses.image_id)
-    render_result = render_poses(poses, camera, str(catalogue_used), str(out), config.render, force=force,
-                                 workers=workers, executor=executor, ray_address=ray_address, dem=config.catalogue.dem,
-                                 progress=progress)
-    timings["render_s"] = render_result.wall_s
+    stale: list = []
+    render_result = None
+    if render:
+        stale = remove_stale_images(out / "images", poses.image_id)
+        render_result = render_poses(poses, camera, str(catalogue_used), str(out), config.render, force=force,
+                                     workers=workers, executor=executor, ray_address=ray_address,
+                                     dem=config.catalogue.dem, progress=progress)
+        timings["render_s"] = render_result.wall_s
 
     # Ground truth (the images just written are checked like external ones).
     t0 = time.perf_counter()
@@ -297,7 +302,8 @@ def build_dataset(config: DatasetConfig, out_dir: str | Path, workers: int = 1, 
     terrain = (load_terrain(str(catalogue_used), dem=config.catalogue.dem)
                if config.masks.check_terrain_occlusion and in_process else None)
     masks = write_ground_truth(out, poses, camera, catalogue, config.masks, terrain=terrain,
-                               images_dir=out / "images", progress=progress, workers=workers, executor=executor,
+                               images_dir=out / "images" if render else None, progress=progress, workers=workers,
+                               executor=executor,
                                ray_address=ray_address, catalogue_path=catalogue_used, dem=config.catalogue.dem)
     timings["masks_s"] = time.perf_counter() - t0
 
@@ -308,15 +314,17 @@ def build_dataset(config: DatasetConfig, out_dir: str | Path, workers: int = 1, 
     manifest = build_manifest(
         "datagen dataset", config=to_mapping(config), seeds={"dataset": config.seed, "render": config.render.seed},
         inputs={"config": config_path} if config_path is not None else None,
-        counts={"images": len(poses), "rendered": render_result.rendered,
-                "kept_existing_images": render_result.skipped_existing, "render_failed": len(render_result.failed),
-                "redrawn_existing_images": len(render_result.redrawn), "removed_stale_images": len(stale),
+        counts={"images": len(poses), "rendered": render_result.rendered if render_result else 0,
+                "kept_existing_images": render_result.skipped_existing if render_result else 0,
+                "render_failed": len(render_result.failed) if render_result else 0,
+                "redrawn_existing_images": len(render_result.redrawn) if render_result else 0,
+                "removed_stale_images": len(stale),
                 "annotated_images": masks.n_images, "annotations": masks.n_annotations,
                 "split": {k: len(v) for k, v in split.items()}},
         catalogue={"origin": catalogue_origin, "path": str(catalogue_used), "craters": len(catalogue)},
         poses=pose_info, camera=camera.to_dict(), ground_truth_rejections=masks.rejected,
         skipped_images={str(k): v for k, v in masks.skipped_images.items()},
-        render_seconds_per_image=render_result.seconds_per_image, timings_s=timings,
+        render_seconds_per_image=render_result.seconds_per_image if render_result else None, timings_s=timings,
         frames={"poses": "MOON_FIXED", "camera": "OpenCV: +z boresight, +x right, +y down"},
     )
     atomic_write_json(out / "manifest.json", manifest)

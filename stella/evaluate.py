@@ -155,11 +155,10 @@ class StageLog:
 # -- the dataset stage -------------------------------------------------------------------------------
 
 def _orbit_dataset(run_dir: Path, days: float, rendered: bool, workers: int, executor: str,
-                   ray_address: str | None, progress: bool, log: StageLog, echo) -> Path:
-    """The first ``days`` of the CRESENT-365 orbit as a dataset folder under the run folder."""
-    from datagen.config import load_orbit_config
-    from datagen.dataset import build_dataset, load_dataset_config
-    from datagen.orbit import run_orbit
+                   ray_address: str | None, progress: bool, log: StageLog, echo) -> tuple[Path, bool]:
+    """The first ``days`` of the CRESENT-365 orbit as a dataset folder under the run folder
+    (and whether it was built now)."""
+    from datagen.dataset import build_dataset, load_dataset_config, orbit_poses
 
     if not days > 0:
         raise InputError(f"--orbit-days, value {days!r}: must be positive")
@@ -174,58 +173,16 @@ def _orbit_dataset(run_dir: Path, days: float, rendered: bool, workers: int, exe
         outputs.append(folder / "annotations.json")
 
     def work() -> None:
-        orbit_dir = folder / "orbit"
-        if not (orbit_dir / "manifest.json").is_file():
-            run_orbit(load_orbit_config(orbit_path), orbit_dir, config_path=orbit_path, progress=progress)
-        from stella.io.readers import read_poses
-
-        poses = read_poses(orbit_dir / "poses.parquet")
-        et = poses.table.column("et_s").to_numpy()
+        table, _, _ = orbit_poses(base, folder, progress)  # the whole orbit, reused by build_dataset
+        et = table.column("et_s").to_numpy()
         limit = int(np.count_nonzero(et < et[0] + days * 86400.0))
         overrides = [f"limit={limit}"] + ([] if rendered else ["masks.coco_masks=false"])
         config = load_dataset_config(config_path, overrides)
-        if rendered:
-            build_dataset(config, folder, workers=workers, executor=executor, ray_address=ray_address,
-                          progress=progress, config_path=config_path)
-        else:
-            _ground_truth_only(config, folder, workers, executor, ray_address, progress)
+        build_dataset(config, folder, workers=workers, executor=executor, ray_address=ray_address,
+                      progress=progress, config_path=config_path, render=rendered)
 
     ran = log.run("dataset", key, outputs, work, echo)
     return folder, ran
-
-
-def _ground_truth_only(config, folder: Path, workers: int, executor: str, ray_address: str | None,
-                       progress: bool) -> None:
-    """Poses, camera, catalogue and ``gt_ellipses.parquet`` of an orbit dataset, no images."""
-    from datagen.dataset import make_split, orbit_poses
-    from datagen.masks import read_catalogue_view, write_ground_truth
-    from datagen.terrain_sampling import load_terrain, synthetic_catalogue_path
-    from stella.io import atomic_write_bytes, atomic_write_table, build_manifest
-    from stella.io.readers import poses_from_table
-
-    catalogue_path = Path(config.catalogue.path) if config.catalogue.path else \
-        synthetic_catalogue_path(config.catalogue.synthetic, progress=progress)
-    local = folder / "catalogue.parquet"
-    if catalogue_path.resolve() != local.resolve():
-        atomic_write_bytes(local, catalogue_path.read_bytes())
-    table, camera, _ = orbit_poses(config, folder, progress)
-    if config.limit is not None and table.num_rows > config.limit:
-        table = table.slice(0, config.limit)
-    poses = poses_from_table(table, source="poses")
-    atomic_write_table(folder / "poses.parquet", table)
-    atomic_write_json(folder / "camera.json", camera.to_dict())
-    catalogue, _ = read_catalogue_view(local)
-    in_process = workers == 1 and executor == "process"
-    terrain = load_terrain(str(local)) if (config.masks.check_terrain_occlusion and in_process) else None
-    result = write_ground_truth(folder, poses, camera, catalogue, config.masks, terrain=terrain, images_dir=None,
-                                progress=progress, workers=workers, executor=executor, ray_address=ray_address,
-                                catalogue_path=local)
-    atomic_write_json(folder / "split.json", make_split(poses.image_id, config.split, config.seed))
-    atomic_write_json(folder / "manifest.json", build_manifest(
-        "stella evaluate (ground-truth-only dataset)", config=to_mapping(config),
-        counts={"images": len(poses), "ground_truth": result.n_annotations}, poses={"source": "orbit"},
-        catalogue={"path": str(local), "origin": str(catalogue_path)}, camera=camera.to_dict(),
-        ground_truth_rejections=result.rejected))
 
 
 def is_orbit_dataset(dataset: Dataset) -> bool:

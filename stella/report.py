@@ -21,7 +21,6 @@ from typing import Any
 import numpy as np
 import pyarrow.parquet as pq
 
-from stella.geometry import angular_error_rad, position_error_m, quaternion_to_matrix, surface_error_m
 from stella.io import atomic_write_text, read_json
 from stella.io.dataset import Dataset
 from stella.io.readers import read_estimates
@@ -43,31 +42,10 @@ STAT_KEYS = ("mean", "median", "std", "rms")
 
 def per_image_errors(estimates_path: str | Path, dataset: Dataset) -> dict[str, dict[str, np.ndarray]]:
     """Per method: image ids, statuses and the three errors of each image (NaN without a pose)."""
+    from stella.scoring import image_errors
+
     poses = dataset.poses
-    lookup = {int(i): k for k, i in enumerate(poses.image_id)}
-    data = read_estimates(estimates_path)
-    out = {}
-    method = data["method"].astype(str)
-    for name in sorted(set(method.tolist())):
-        sel = np.flatnonzero(method == name)
-        ids = data["image_id"][sel]
-        rows = np.array([lookup[int(i)] for i in ids], dtype=np.int64)
-        pos = np.column_stack([data[k][sel] for k in ("x_m", "y_m", "z_m")]).reshape(-1, 3)
-        quat = np.column_stack([data[k][sel] for k in ("qw", "qx", "qy", "qz")]).reshape(-1, 4)
-        ok = (data["status"][sel].astype(str) == "ok") & np.isfinite(pos).all(axis=1)
-        p_err = np.full(sel.size, np.nan)
-        a_err = np.full(sel.size, np.nan)
-        s_err = np.full(sel.size, np.nan)
-        if ok.any():
-            p_err[ok] = position_error_m(pos[ok], poses.position_moon[rows[ok]])
-        att = ok & np.isfinite(quat).all(axis=1)
-        if att.any():
-            R = quaternion_to_matrix(quat[att])
-            a_err[att] = np.degrees(angular_error_rad(R, poses.R_moon_from_cam[rows[att]]))
-            s_err[att] = surface_error_m(pos[att], R, poses.position_moon[rows[att]], poses.R_moon_from_cam[rows[att]])
-        out[name] = {"image_id": ids, "status": data["status"][sel].astype(str), "position_error_m": p_err,
-                     "angular_error_deg": a_err, "surface_error_m": s_err}
-    return out
+    return image_errors(read_estimates(estimates_path), poses.image_id, poses.position_moon, poses.R_moon_from_cam)
 
 
 def _pose_column(dataset: Dataset, name: str) -> dict[int, float]:

@@ -27,38 +27,61 @@ def _stats(values: np.ndarray) -> dict:
             "p95": float(np.percentile(values, 95)), "max": float(values.max())}
 
 
-def score_estimates(estimates_path: str | Path, poses_path: str | Path) -> dict:
-    """Metrics per method of an estimates table against the true poses of a dataset."""
-    true_ids, true_pos, true_R = read_poses(poses_path)
-    data = read_estimates(estimates_path, known_image_ids=true_ids, poses_source=poses_file(poses_path))
+def image_errors(data: dict[str, np.ndarray], true_ids: np.ndarray, true_pos: np.ndarray,
+                 true_R: np.ndarray) -> dict[str, dict[str, np.ndarray]]:
+    """Per method, per image: the three errors against the true poses (NaN where there is no pose).
+
+    Parameters
+    ----------
+    data : estimates columns (:func:`stella.io.readers.read_estimates`).
+    true_ids : (N,) image ids of the true poses.
+    true_pos : (N, 3) true camera centres, m, ``MOON_FIXED``.
+    true_R : (N, 3, 3) true ``R_moon_from_cam``.
+
+    Returns
+    -------
+    dict : method -> ``image_id``, ``status``, ``ok`` (a pose), ``position_error_m``,
+        ``angular_error_deg``, ``surface_error_m`` (the last two also NaN without an attitude).
+    """
     lookup = {int(i): k for k, i in enumerate(true_ids)}
-    out: dict = {}
-    methods = sorted(set(data["method"].tolist()))
-    image_id = data["image_id"]
     method = data["method"].astype(str)
     status = data["status"].astype(str)
     position = np.column_stack([data[k] for k in ("x_m", "y_m", "z_m")]).reshape(-1, 3)
     quat = np.column_stack([data[k] for k in ("qw", "qx", "qy", "qz")]).reshape(-1, 4)
-    runtime = data["runtime_s"] if "runtime_s" in data else np.full(method.size, np.nan)
-    for name in methods:
+    out: dict = {}
+    for name in sorted(set(method.tolist())):
         sel = np.flatnonzero(method == name)
-        ok = sel[(status[sel] == "ok") & np.all(np.isfinite(position[sel]), axis=1)]
-        rows = np.array([lookup[int(i)] for i in image_id[ok]], dtype=np.int64)
-        pos_err = position_error_m(position[ok], true_pos[rows]) if ok.size else np.zeros(0)
-        has_att = np.all(np.isfinite(quat[ok]), axis=1) if ok.size else np.zeros(0, dtype=bool)
-        ang = np.full(ok.size, np.nan)
-        surf = np.full(ok.size, np.nan)
-        if has_att.any():
-            R_est = quaternion_to_matrix(quat[ok][has_att])
-            ang[has_att] = np.degrees(angular_error_rad(R_est, true_R[rows[has_att]]))
-            surf[has_att] = surface_error_m(position[ok][has_att], R_est, true_pos[rows[has_att]], true_R[rows[has_att]])
-        statuses, counts = np.unique(status[sel], return_counts=True)
+        rows = np.array([lookup[int(i)] for i in data["image_id"][sel]], dtype=np.int64)
+        pos = position[sel]
+        ok = (status[sel] == "ok") & np.all(np.isfinite(pos), axis=1)
+        att = ok & np.all(np.isfinite(quat[sel]), axis=1)
+        p_err, ang, surf = (np.full(sel.size, np.nan) for _ in range(3))
+        if ok.any():
+            p_err[ok] = position_error_m(pos[ok], true_pos[rows[ok]])
+        if att.any():
+            R_est = quaternion_to_matrix(quat[sel][att])
+            ang[att] = np.degrees(angular_error_rad(R_est, true_R[rows[att]]))
+            surf[att] = surface_error_m(pos[att], R_est, true_pos[rows[att]], true_R[rows[att]])
+        out[name] = {"image_id": data["image_id"][sel], "status": status[sel], "ok": ok, "rows": sel,
+                     "position_error_m": p_err, "angular_error_deg": ang, "surface_error_m": surf}
+    return out
+
+
+def score_estimates(estimates_path: str | Path, poses_path: str | Path) -> dict:
+    """Metrics per method of an estimates table against the true poses of a dataset."""
+    true_ids, true_pos, true_R = read_poses(poses_path)
+    data = read_estimates(estimates_path, known_image_ids=true_ids, poses_source=poses_file(poses_path))
+    runtime = data["runtime_s"] if "runtime_s" in data else np.full(data["method"].size, np.nan)
+    out: dict = {}
+    for name, e in image_errors(data, true_ids, true_pos, true_R).items():
+        n_images, n_posed = int(e["ok"].size), int(e["ok"].sum())
+        statuses, counts = np.unique(e["status"], return_counts=True)
         out[name] = {
-            "images": int(sel.size), "with_pose": int(ok.size),
-            "fraction_with_pose": float(ok.size / sel.size) if sel.size else 0.0,
+            "images": n_images, "with_pose": n_posed,
+            "fraction_with_pose": float(n_posed / n_images) if n_images else 0.0,
             "statuses": {str(s): int(c) for s, c in zip(statuses, counts)},
-            "position_error_m": _stats(pos_err), "angular_error_deg": _stats(ang),
-            "surface_error_m": _stats(surf), "runtime_s": _stats(runtime[sel]),
+            "position_error_m": _stats(e["position_error_m"]), "angular_error_deg": _stats(e["angular_error_deg"]),
+            "surface_error_m": _stats(e["surface_error_m"]), "runtime_s": _stats(runtime[e["rows"]]),
         }
     return out
 
@@ -91,4 +114,4 @@ def write_metrics(estimates_paths: list[str | Path], poses_path: str | Path, out
     return metrics
 
 
-__all__ = ["score_estimates", "format_metrics", "write_metrics"]
+__all__ = ["image_errors", "score_estimates", "format_metrics", "write_metrics"]

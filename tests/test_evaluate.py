@@ -118,7 +118,6 @@ def test_changing_only_an_od_setting_reruns_only_the_od_and_what_follows(orbit_r
 
 
 def test_a_killed_evaluation_resumes_to_the_same_report_numbers(smoke, tmp_path, monkeypatch):
-    import stella.od.tables
     from stella.evaluate import evaluate, load_evaluate_config
 
     config = load_evaluate_config(CONFIGS / "evaluate.yaml", ["run_od=never"])
@@ -143,7 +142,6 @@ def test_a_killed_evaluation_resumes_to_the_same_report_numbers(smoke, tmp_path,
         return {m: {k: v for k, v in values.items() if k != "runtime_s"} for m, values in metrics.items()}
 
     assert numbers(resumed.metrics) == numbers(reference.metrics)
-    assert stella.od.tables  # imported: the OD module is not needed on random poses
 
 
 def test_the_smoke_evaluation_with_a_checkpoint_reports_table3(smoke, tmp_path, capsys):

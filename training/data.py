@@ -73,6 +73,17 @@ def decode_rle(segmentation: dict) -> np.ndarray:
     return mask_utils.decode(rle)
 
 
+def ground_truth_rles(annotations: list[dict]) -> list[dict]:
+    """The RLEs of an image's annotations in the form pycocotools' ``iou`` takes (bytes counts)."""
+    rles = []
+    for ann in annotations:
+        seg = dict(ann["segmentation"])
+        if isinstance(seg["counts"], str):
+            seg["counts"] = seg["counts"].encode("ascii")
+        rles.append(seg)
+    return rles
+
+
 def sample_seed(seed: int, epoch: int, index: int) -> int:
     """A reproducible 63-bit seed for one sample of one epoch."""
     return int(np.random.SeedSequence([seed, epoch, index]).generate_state(1, np.uint64)[0] >> np.uint64(1))

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from pycocotools import mask as mask_utils
 
-from training.inference import Prediction, prediction_rles
+from training.inference import Prediction, predict, prediction_rles
 
 # -- matching and the F1 sweep -------------------------------------------------------------------
 
@@ -189,8 +189,6 @@ def evaluate(model: torch.nn.Module, samples: Iterable[tuple[int, np.ndarray, li
     for each image, the scores, the matched ground-truth index of each prediction and the best
     IoU of each (and the prediction itself when ``keep_predictions``).
     """
-    from training.inference import predict
-
     accumulator = SweepAccumulator(np.asarray(thresholds, dtype=float))
     per_image = []
     elapsed = 0.0

@@ -66,7 +66,7 @@ def _init_evaluator(checkpoint: str, dataset_dir: str, device: str, threads: int
 def _evaluate_image(image_id: int) -> dict:
     """Runner ``task``: predictions of one image matched to its ground truth (all scores >= 0.05)."""
     from stella.ellipse_fit import ellipse_from_mask
-    from training.data import load_image
+    from training.data import ground_truth_rles, load_image
 
     dataset = _WORKER["dataset"]
     path = dataset.image_path(int(image_id))
@@ -74,12 +74,7 @@ def _evaluate_image(image_id: int) -> dict:
         raise InputError(f"{path}: image not found (the dataset has no rendered image {int(image_id)})")
     image = load_image(path)
     anns = _WORKER["annotations"].get(int(image_id), [])
-    rles = []
-    for ann in anns:
-        seg = dict(ann["segmentation"])
-        if isinstance(seg["counts"], str):
-            seg["counts"] = seg["counts"].encode("ascii")
-        rles.append(seg)
+    rles = ground_truth_rles(anns)
     t0 = time.perf_counter()
     prediction = predict(_WORKER["model"], [image], device=_WORKER["device"])[0]
     seconds = time.perf_counter() - t0

@@ -9,8 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from stella.ellipse_fit import ellipse_from_mask
-from training.inference import Prediction, local_mask
+from stella.detect import prediction_to_ellipses
 
 LOG_EVERY_STEPS = 5
 
@@ -23,17 +22,6 @@ def draw_ellipses(canvas: np.ndarray, ellipses: np.ndarray, color: tuple[int, in
         cv2.ellipse(canvas, (int(round(x * scale)), int(round(y * scale))),
                     (max(int(round(a * scale)), 1), max(int(round(b * scale)), 1)),
                     float(np.degrees(theta)), 0.0, 360.0, color, thickness, cv2.LINE_AA, shift)
-
-
-def prediction_ellipses(prediction: Prediction) -> np.ndarray:
-    """Ellipses (N, 5) fitted to the predicted masks (empty masks dropped)."""
-    out = []
-    for prob, box in zip(prediction.mask_probs, prediction.boxes):
-        x0, y0, mask = local_mask(prob, box, prediction.image_size)
-        ellipse = ellipse_from_mask(mask, x0, y0)
-        if ellipse is not None:
-            out.append(ellipse)
-    return np.array(out).reshape(-1, 5)
 
 
 def panel(image: np.ndarray, gt_ellipses: np.ndarray, predicted: np.ndarray) -> np.ndarray:
@@ -95,7 +83,7 @@ class TrainLogger:
             image = load_image(dataset.image_path(record["image_id"]))
             gt = np.array([[e["x_px"], e["y_px"], e["a_px"], e["b_px"], e["theta_rad"]]
                            for e in (a.get("ellipse") for a in by_id.get(record["image_id"], [])) if e]).reshape(-1, 5)
-            predicted = prediction_ellipses(prediction.above(best["threshold"]))
+            predicted, _ = prediction_to_ellipses(prediction.above(best["threshold"]))
             self.writer.add_image(f"val/panel_{k}", panel(image, gt, predicted), epoch, dataformats="HWC")
         self.writer.flush()
 

@@ -9,12 +9,11 @@ sample order, crops, augmentation and the model's own sampling are seeded by (se
 
 from __future__ import annotations
 
-import json
+import math
 import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
@@ -27,7 +26,7 @@ from stella.io.dataset import Dataset
 from training import engine
 from training.checkpoint import load_checkpoint, make_checkpoint, save_checkpoint
 from training.config import TrainConfig
-from training.data import CraterDataset, annotations_by_image, collate, load_image
+from training.data import CraterDataset, annotations_by_image, collate, ground_truth_rles, load_image
 from training.model import build_model, count_parameters
 from training.tensorboard import TrainLogger
 
@@ -66,13 +65,8 @@ def validation_samples(dataset: Dataset, image_ids: np.ndarray):
     """``(image_id, image, ground-truth RLEs)`` for :func:`training.engine.evaluate`."""
     by_image = annotations_by_image(dataset)
     for image_id in image_ids:
-        rles = []
-        for ann in by_image.get(int(image_id), []):
-            seg = dict(ann["segmentation"])
-            if isinstance(seg["counts"], str):
-                seg["counts"] = seg["counts"].encode("ascii")
-            rles.append(seg)
-        yield int(image_id), load_image(dataset.image_path(int(image_id))), rles
+        yield (int(image_id), load_image(dataset.image_path(int(image_id))),
+               ground_truth_rles(by_image.get(int(image_id), [])))
 
 
 def pick_validation_ids(dataset: Dataset, split: str, limit: int | None) -> np.ndarray:
@@ -123,8 +117,7 @@ def train_cda(dataset_dir: str | Path, out_dir: str | Path, config: TrainConfig,
     params = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.SGD(params, lr=config.optim.lr, momentum=config.optim.momentum,
                                 weight_decay=config.optim.weight_decay)
-    iters_per_epoch = len(epoch_order(len(train_set), config.seed, 0, rank, world)) // config.batch_size \
-        + (1 if len(epoch_order(len(train_set), config.seed, 0, rank, world)) % config.batch_size else 0)
+    iters_per_epoch = math.ceil(len(epoch_order(len(train_set), config.seed, 0, rank, world)) / config.batch_size)
     total_iters = iters_per_epoch * config.epochs
     milestones = [m * iters_per_epoch for m in config.optim.milestones]
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda it: engine.lr_factor(
@@ -214,7 +207,3 @@ def train_cda(dataset_dir: str | Path, out_dir: str | Path, config: TrainConfig,
     return TrainResult(out_dir=out, epochs_run=config.epochs - start_epoch, best_epoch=best_epoch,
                        best=best_metrics, wall_s=time.perf_counter() - started)
 
-
-def read_history(out_dir: str | Path) -> list[dict[str, Any]]:
-    path = Path(out_dir) / "history.json"
-    return json.loads(path.read_text()) if path.is_file() else []
