@@ -50,7 +50,6 @@ from stella.geometry import (
 from stella.locate import LocateConfig, locate_image
 from stella.pose import estimate_pose
 from stella.simulate import DetectionNoise, draw_prior, simulate_detections
-from stella.types import CraterSet
 
 
 def default_catalogue() -> Path:
@@ -82,9 +81,9 @@ def make_case(index: CatalogueIndex, camera: Camera, rng: np.random.Generator, m
     position, R = random_pose(rng, off_nadir)
     rows = index.visible_subcatalogue(position, R, camera, sigma_pos_m=0.0, sigma_att_deg=0.0,
                                       min_axis_px=min_gt_axis_px)
-    arr = index.arrays
-    proj = project_craters(arr.centres_moon[rows], arr.a_m[rows], arr.b_m[rows], arr.theta_rad[rows], position, R,
-                           camera)
+    craters = index.craters
+    proj = project_craters(craters.centres_moon[rows], craters.a_m[rows], craters.b_m[rows], craters.theta_rad[rows],
+                           position, R, camera)
     ok = proj.visible & ellipses_in_image(proj.ellipses, camera)
     ok[ok] &= proj.ellipses[ok, 3] >= min_gt_axis_px
     return off_nadir, position, R, rows[ok], proj.ellipses[ok]
@@ -207,9 +206,7 @@ def main() -> None:
                 p = prior if not suffix else dataclasses.replace(prior, sigma_att_deg=0.0)
                 est = locate_image(det, p, index, camera, config)
                 real = source >= 0
-                arr = index.arrays
-                craters = CraterSet(arr.crater_id, arr.centres_moon, arr.a_m, arr.b_m, arr.theta_rad).subset(
-                    gt_rows[source[real]])
+                craters = index.craters.subset(gt_rows[source[real]])
                 t = time.perf_counter()
                 oracle = estimate_pose(det[real], craters, p, camera, config=config.pose)
                 oracle = dataclasses.replace(oracle, runtime_s=time.perf_counter() - t)

@@ -17,7 +17,7 @@ import pyarrow as pa
 from catalogue_tools.dem import Terrain, resolve_dem
 from catalogue_tools.rim import DEFAULT_RIM_POINTS, apply_rim_correction
 from catalogue_tools.robbins import RobbinsFilter, read_robbins_csv
-from catalogue_tools.schema import catalogue_arrays, load_catalogue, meta_path_for, validate_catalogue_table
+from catalogue_tools.schema import load_catalogue, meta_path_for, validate_catalogue_table
 from catalogue_tools.synthetic import build_synthetic_catalogue
 from stella.errors import InputError
 from stella.geometry import MOON_RADIUS_M
@@ -154,8 +154,9 @@ def catalogue_summary(path: str | Path) -> str:
     """The report ``catalogue info`` prints: counts, diameter histogram, coverage, rim heights, provenance."""
     path = Path(path)
     table = load_catalogue(path)
-    arrays = catalogue_arrays(table)
-    n = len(arrays)
+    n = table.num_rows
+    a_m, b_m, rim_height_m = (table[name].to_numpy() for name in ("a_m", "b_m", "rim_height_m"))
+    lat_deg, lon_deg = table["lat_deg"].to_numpy(), table["lon_deg"].to_numpy()
     lines = [f"{path}: {n} craters"]
     meta_file = meta_path_for(path)
     if meta_file.is_file():
@@ -168,27 +169,27 @@ def catalogue_summary(path: str | Path) -> str:
         lines.append("  by source: " + ", ".join(f"{v} {c}" for v, c in zip(values, counts)))
     if n == 0:
         return "\n".join(lines)
-    diameter_km = (arrays.a_m + arrays.b_m) / 1000.0
+    diameter_km = (a_m + b_m) / 1000.0
     lines.append(f"  diameter (a + b): {diameter_km.min():.3f} - {diameter_km.max():.1f} km, median {np.median(diameter_km):.3f} km")
     for threshold in (1, 2, 5, 10, 20, 50, 100):
         lines.append(f"    N(D >= {threshold:>3d} km) = {int(np.sum(diameter_km >= threshold))}")
     lines.append("  diameter histogram (log-scaled bars):")
     lines.extend(_histogram_lines(diameter_km))
-    ratio = arrays.a_m / arrays.b_m
+    ratio = a_m / b_m
     lines.append(f"  ellipticity a/b: median {np.median(ratio):.3f}, 95th percentile {np.percentile(ratio, 95):.3f}")
     # Coverage: share of the sphere's area in 1 x 1 deg cells that hold at least one crater.
-    lat_bin = np.clip(np.floor(arrays.lat_deg + 90.0).astype(int), 0, 179)
-    lon_bin = np.clip(np.floor(arrays.lon_deg + 180.0).astype(int), 0, 359)
+    lat_bin = np.clip(np.floor(lat_deg + 90.0).astype(int), 0, 179)
+    lon_bin = np.clip(np.floor(lon_deg + 180.0).astype(int), 0, 359)
     occupied = np.zeros((180, 360), dtype=bool)
     occupied[lat_bin, lon_bin] = True
     band_area = np.sin(np.radians(np.arange(-89, 91))) - np.sin(np.radians(np.arange(-90, 90)))
     covered = float((occupied * band_area[:, None]).sum() / (2.0 * 360.0))
     area_km2 = 4.0 * np.pi * (MOON_RADIUS_M / 1000.0) ** 2 * covered
-    lines.append(f"  coverage: lat {arrays.lat_deg.min():.2f} .. {arrays.lat_deg.max():.2f} deg, "
-                 f"lon {arrays.lon_deg.min():.2f} .. {arrays.lon_deg.max():.2f} deg; "
+    lines.append(f"  coverage: lat {lat_deg.min():.2f} .. {lat_deg.max():.2f} deg, "
+                 f"lon {lon_deg.min():.2f} .. {lon_deg.max():.2f} deg; "
                  f"{100 * covered:.1f} % of the Moon's area in 1-deg cells with craters")
     if area_km2 > 0:
         lines.append(f"  density over covered cells: {n / area_km2 * 1e6:.0f} craters per 10^6 km^2")
-    rim = arrays.rim_height_m
-    lines.append(f"  rim height: min {rim.min():.1f} m, median {np.median(rim):.1f} m, max {rim.max():.1f} m")
+    lines.append(f"  rim height: min {rim_height_m.min():.1f} m, median {np.median(rim_height_m):.1f} m, "
+                 f"max {rim_height_m.max():.1f} m")
     return "\n".join(lines)

@@ -34,8 +34,8 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from catalogue_tools.schema import CatalogueArrays, catalogue_arrays, load_catalogue
-from stella.geometry import Camera
+from catalogue_tools.schema import crater_set, load_catalogue
+from stella.geometry import Camera, CraterSet, unit_to_latlon
 
 #: Default pixel threshold on the semi-major axis of a crater's image.
 DEFAULT_MIN_AXIS_PX = 3.0
@@ -52,26 +52,25 @@ class CatalogueIndex:
     Parameters
     ----------
     catalogue : a ``catalogue.parquet`` path, a pyarrow Table in the catalogue schema, or
-        :class:`catalogue_tools.schema.CatalogueArrays`.
+        :class:`stella.geometry.CraterSet`.
 
     Attributes
     ----------
-    arrays : the catalogue's required columns as numpy arrays (row order of the table).
+    craters : the catalogue's craters as a :class:`stella.geometry.CraterSet` (row order of the table).
     table : the table (None when built from arrays); :meth:`subtable` takes rows from it.
     """
 
     BAND_DEG = 1.0
 
-    def __init__(self, catalogue: str | Path | pa.Table | CatalogueArrays) -> None:
+    def __init__(self, catalogue: str | Path | pa.Table | CraterSet) -> None:
         if isinstance(catalogue, (str, Path)):
             catalogue = load_catalogue(catalogue)
         self.table = catalogue if isinstance(catalogue, pa.Table) else None
-        self.arrays = catalogue_arrays(catalogue)
-        centres = self.arrays.centres_moon
+        self.craters = crater_set(catalogue)
+        centres = self.craters.centres_moon
         radius = np.linalg.norm(centres, axis=1)
         up = centres / radius[:, None] if radius.size else centres
-        lat = np.degrees(np.arcsin(np.clip(up[:, 2], -1.0, 1.0)))
-        lon = np.degrees(np.arctan2(up[:, 1], up[:, 0]))
+        lat, lon = unit_to_latlon(up)
         self._n_bands = int(round(180.0 / self.BAND_DEG))
         band = np.clip(np.floor((lat + 90.0) / self.BAND_DEG).astype(np.int64), 0, self._n_bands - 1)
         key = band * 1000.0 + (lon + 180.0)
@@ -79,11 +78,11 @@ class CatalogueIndex:
         self._order = order.astype(np.int64)
         self._key = key[order]
         # Packed per-crater data in index order: up (3), radius, a_m.
-        self._packed = np.ascontiguousarray(np.column_stack([up, radius, self.arrays.a_m])[order])
+        self._packed = np.ascontiguousarray(np.column_stack([up, radius, self.craters.a_m])[order])
         self._min_radius = float(radius.min()) if radius.size else 0.0
 
     def __len__(self) -> int:
-        return len(self.arrays)
+        return len(self.craters)
 
     def subtable(self, indices: np.ndarray) -> pa.Table:
         """Rows ``indices`` of the catalogue table."""

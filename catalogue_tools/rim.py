@@ -18,8 +18,8 @@ import pyarrow as pa
 from tqdm import tqdm
 
 from catalogue_tools.dem import Terrain
-from catalogue_tools.schema import latlon_to_unit, with_rim_heights
-from stella.geometry import MOON_RADIUS_M, local_enu_frame
+from catalogue_tools.schema import with_rim_heights
+from stella.geometry import MOON_RADIUS_M, latlon_to_unit, local_enu_frame
 
 DEFAULT_RIM_POINTS = 16
 

@@ -26,7 +26,6 @@ North = Up x East; the x axis replaces z within ~2 m of a pole).
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -35,7 +34,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from stella.errors import InputError
-from stella.geometry import MOON_RADIUS_M
+from stella.geometry import MOON_RADIUS_M, CraterSet, latlon_to_unit
 from stella.io.readers import validate_catalogue
 
 REQUIRED_COLUMNS: tuple[str, ...] = ("crater_id", "lat_deg", "lon_deg", "a_m", "b_m", "theta_rad",
@@ -50,21 +49,6 @@ def meta_path_for(catalogue_path: str | Path) -> Path:
     """``catalogue.parquet`` -> ``catalogue.meta.json`` (same folder, same stem)."""
     path = Path(catalogue_path)
     return path.with_name(path.stem + META_SUFFIX)
-
-
-def latlon_to_unit(lat_deg: np.ndarray, lon_deg: np.ndarray) -> np.ndarray:
-    """Unit vectors (N, 3) in ``MOON_FIXED`` of planetocentric (lat, lon) in degrees."""
-    lat = np.radians(np.asarray(lat_deg, dtype=float))
-    lon = np.radians(np.asarray(lon_deg, dtype=float))
-    cos_lat = np.cos(lat)
-    return np.stack([cos_lat * np.cos(lon), cos_lat * np.sin(lon), np.sin(lat)], axis=-1)
-
-
-def unit_to_latlon(vectors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(lat_deg, lon_deg) of vectors (..., 3); longitude in (-180, 180]."""
-    v = np.asarray(vectors, dtype=float)
-    lat = np.degrees(np.arctan2(v[..., 2], np.hypot(v[..., 0], v[..., 1])))
-    return lat, wrap_longitude_deg(np.degrees(np.arctan2(v[..., 1], v[..., 0])))
 
 
 def wrap_longitude_deg(lon_deg: np.ndarray) -> np.ndarray:
@@ -92,31 +76,21 @@ def in_region(lat_deg: np.ndarray, lon_deg: np.ndarray,
     return in_lat & in_lon
 
 
-@dataclasses.dataclass(frozen=True)
-class CatalogueArrays:
-    """The required catalogue columns as numpy arrays (float64, SI), one row per crater.
+def crater_set(table: pa.Table | Mapping[str, Any] | CraterSet) -> CraterSet:
+    """The craters of a catalogue table as :class:`stella.geometry.CraterSet` (the one crater-array type).
 
-    Built by :func:`catalogue_arrays` from a table that :func:`load_catalogue` validated;
-    ``centres_moon`` is the (N, 3) stack of ``x_m, y_m, z_m`` (``MOON_FIXED``, m).
+    Parameters
+    ----------
+    table : a table that :func:`load_catalogue` validated (or any mapping of the columns
+        ``crater_id, x_m, y_m, z_m, a_m, b_m, theta_rad``); a ``CraterSet`` is returned as is.
+
+    Returns
+    -------
+    CraterSet : ids (int64), rim centres (N, 3) m in ``MOON_FIXED`` (the stack of ``x_m, y_m, z_m``),
+        semi-axes m and angles rad, in the table's row order. The other columns (``lat_deg``,
+        ``lon_deg``, ``rim_height_m``, ...) stay in the table.
     """
-
-    crater_id: np.ndarray
-    lat_deg: np.ndarray
-    lon_deg: np.ndarray
-    a_m: np.ndarray
-    b_m: np.ndarray
-    theta_rad: np.ndarray
-    centres_moon: np.ndarray
-    radius_m: np.ndarray
-    rim_height_m: np.ndarray
-
-    def __len__(self) -> int:
-        return int(self.crater_id.shape[0])
-
-
-def catalogue_arrays(table: pa.Table | Mapping[str, Any] | CatalogueArrays) -> CatalogueArrays:
-    """Required columns of a catalogue table (pyarrow Table or mapping of arrays) as numpy arrays."""
-    if isinstance(table, CatalogueArrays):
+    if isinstance(table, CraterSet):
         return table
 
     def column(name: str, dtype: type) -> np.ndarray:
@@ -126,11 +100,8 @@ def catalogue_arrays(table: pa.Table | Mapping[str, Any] | CatalogueArrays) -> C
         return np.ascontiguousarray(np.asarray(col, dtype=dtype))
 
     centres = np.column_stack([column("x_m", float), column("y_m", float), column("z_m", float)])
-    return CatalogueArrays(crater_id=column("crater_id", np.int64), lat_deg=column("lat_deg", float),
-                           lon_deg=column("lon_deg", float), a_m=column("a_m", float),
-                           b_m=column("b_m", float), theta_rad=column("theta_rad", float),
-                           centres_moon=centres, radius_m=column("radius_m", float),
-                           rim_height_m=column("rim_height_m", float))
+    return CraterSet(crater_id=column("crater_id", np.int64), centres_moon=centres, a_m=column("a_m", float),
+                     b_m=column("b_m", float), theta_rad=column("theta_rad", float))
 
 
 def crater_columns(lat_deg: np.ndarray, lon_deg: np.ndarray, a_m: np.ndarray, b_m: np.ndarray,
@@ -196,7 +167,7 @@ def load_catalogue(path: str | Path, columns: list[str] | None = None) -> pa.Tab
     Returns
     -------
     pyarrow.Table with the required columns in canonical types (``crater_id`` int64, the rest
-    float64) plus the optional ones. Use :func:`catalogue_arrays` for numpy arrays.
+    float64) plus the optional ones. Use :func:`crater_set` for numpy arrays.
 
     Raises
     ------

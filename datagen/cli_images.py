@@ -102,7 +102,7 @@ def masks_command(
     dem: Optional[Path] = typer.Option(None, "--dem", help="Base DEM for the line-of-sight test."),
 ) -> None:
     """Project the catalogue with the true poses: gt_ellipses.parquet and COCO annotations.json."""
-    from datagen.masks import MaskConfig, read_catalogue_view, write_ground_truth
+    from datagen.masks import MaskConfig, read_catalogue_craters, write_ground_truth
     from datagen.terrain_sampling import load_terrain
     from stella.io.dataset import Dataset
 
@@ -111,12 +111,12 @@ def masks_command(
     for name in ("gt_ellipses.parquet", "annotations.json", "masks_manifest.json"):
         check_writable(dataset / name, "--dataset")
     poses, camera = folder.poses, folder.camera
-    view, _ = read_catalogue_view(catalogue)
+    craters, _ = read_catalogue_craters(catalogue)
     terrain = load_terrain(str(catalogue), dem=str(dem) if dem else None) if mask_config.check_terrain_occlusion else None
     images_dir = images if images is not None else dataset / "images"
     if not images_dir.is_dir():
         typer.echo(f"note: {images_dir} not found; writing ground truth for every pose", err=True)
-    result = write_ground_truth(dataset, poses, camera, view, mask_config, terrain=terrain, images_dir=images_dir)
+    result = write_ground_truth(dataset, poses, camera, craters, mask_config, terrain=terrain, images_dir=images_dir)
     atomic_write_json(dataset / "masks_manifest.json", build_manifest(
         "datagen masks", config=to_mapping(mask_config),
         inputs={"poses": dataset / "poses.parquet", "camera": dataset / "camera.json", "catalogue": catalogue},

@@ -30,7 +30,7 @@ from typing import Any, Literal, Sequence
 import numpy as np
 import pyarrow as pa
 
-from datagen.masks import MaskConfig, read_catalogue_view, write_ground_truth
+from datagen.masks import MaskConfig, read_catalogue_craters, write_ground_truth
 from datagen.random_poses import RandomPoseConfig, sample_random_poses
 from datagen.render import RenderConfig, render_poses
 from datagen.terrain_sampling import SyntheticWorldConfig, load_terrain, synthetic_catalogue_path
@@ -255,7 +255,7 @@ def build_dataset(config: DatasetConfig, out_dir: str | Path, workers: int = 1, 
     else:
         catalogue_path = synthetic_catalogue_path(config.catalogue.synthetic, progress=progress)
         catalogue_origin = f"synthetic world {to_mapping(config.catalogue.synthetic)} (cached at {catalogue_path})"
-    catalogue, _ = read_catalogue_view(catalogue_path)
+    catalogue, _ = read_catalogue_craters(catalogue_path)
     out.mkdir(parents=True, exist_ok=True)
     if catalogue_path.stat().st_size <= COPY_CATALOGUE_MAX_BYTES:
         local = out / "catalogue.parquet"

@@ -45,6 +45,7 @@ from stella.geometry import (
     MOON_RADIUS_M,
     REASON_NAMES,
     Camera,
+    CraterSet,
     ellipse_to_conic,
     project_craters,
     project_points,
@@ -106,35 +107,6 @@ class MaskConfig:
 
 
 @dataclass(frozen=True)
-class CatalogueView:
-    """The catalogue columns ground truth needs (numpy, SI), with unit centre directions."""
-
-    crater_id: np.ndarray
-    centres_moon: np.ndarray
-    a_m: np.ndarray
-    b_m: np.ndarray
-    theta_rad: np.ndarray
-    centres_unit: np.ndarray
-
-    @classmethod
-    def from_arrays(cls, crater_id, centres_moon, a_m, b_m, theta_rad) -> "CatalogueView":
-        centres = np.asarray(centres_moon, dtype=float).reshape(-1, 3)
-        return cls(np.asarray(crater_id, dtype=np.int64), centres, np.asarray(a_m, dtype=float),
-                   np.asarray(b_m, dtype=float), np.asarray(theta_rad, dtype=float),
-                   centres / np.linalg.norm(centres, axis=1, keepdims=True))
-
-    @classmethod
-    def from_table(cls, table: pa.Table) -> "CatalogueView":
-        from catalogue_tools.schema import catalogue_arrays
-
-        arr = catalogue_arrays(table)
-        return cls.from_arrays(arr.crater_id, arr.centres_moon, arr.a_m, arr.b_m, arr.theta_rad)
-
-    def __len__(self) -> int:
-        return int(self.crater_id.shape[0])
-
-
-@dataclass(frozen=True)
 class ImageTruth:
     """Ground truth of one image: K craters, ellipses (K, 5) and rejection counts."""
 
@@ -148,14 +120,14 @@ def _count(rejected: dict[str, int], name: str, n: int) -> None:
         rejected[name] = rejected.get(name, 0) + int(n)
 
 
-def view_cone_candidates(catalogue: CatalogueView, position_moon: np.ndarray, R_moon_from_cam: np.ndarray,
+def view_cone_candidates(catalogue: CraterSet, position_moon: np.ndarray, R_moon_from_cam: np.ndarray,
                          camera: Camera, margin_deg: float) -> np.ndarray:
     """Indices of craters whose centre is on the visible side of the Moon and inside the widened view cone."""
     r = np.asarray(position_moon, dtype=float)
     boresight = np.asarray(R_moon_from_cam, dtype=float)[:, 2]
     half = min(camera.half_diagonal_fov_rad + math.radians(margin_deg), math.radians(89.9))
     # Facing side: the camera is above each centre's horizon plane on the sphere (with slack).
-    facing = catalogue.centres_unit @ r > MOON_RADIUS_M * 0.98
+    facing = catalogue.up @ r > MOON_RADIUS_M * 0.98
     to_centre = catalogue.centres_moon - r
     dist = np.linalg.norm(to_centre, axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -166,7 +138,7 @@ def view_cone_candidates(catalogue: CatalogueView, position_moon: np.ndarray, R_
     return np.flatnonzero(facing & inside)
 
 
-def image_ground_truth(catalogue: CatalogueView, position_moon: np.ndarray, R_moon_from_cam: np.ndarray,
+def image_ground_truth(catalogue: CraterSet, position_moon: np.ndarray, R_moon_from_cam: np.ndarray,
                        camera: Camera, config: MaskConfig, terrain: Any = None) -> ImageTruth:
     """Visible craters of one pose and their image ellipses (module docstring, steps 1-6).
 
@@ -210,7 +182,7 @@ def image_ground_truth(catalogue: CatalogueView, position_moon: np.ndarray, R_mo
         keep[sel[low]] = False
     sel = np.flatnonzero(keep)
     if sel.size:
-        up = catalogue.centres_unit[idx[sel]]
+        up = catalogue.up[idx[sel]]
         to_cam = r - catalogue.centres_moon[idx[sel]]
         cos_emission = np.sum(up * to_cam, axis=1) / np.linalg.norm(to_cam, axis=1)
         steep = cos_emission < math.cos(math.radians(config.max_emission_angle_deg))
@@ -337,7 +309,7 @@ class MaskResult:
 _WORKER: dict[str, Any] = {}
 
 
-def _init_mask_objects(catalogue: CatalogueView, camera: Camera, config: MaskConfig, terrain: Any,
+def _init_mask_objects(catalogue: CraterSet, camera: Camera, config: MaskConfig, terrain: Any,
                        images_dir: str | None) -> None:
     """Worker state from objects already in memory (in this process, or pickled to a worker)."""
     _WORKER.update(catalogue=catalogue, camera=camera, config=config, terrain=terrain, images_dir=images_dir)
@@ -348,9 +320,9 @@ def _init_mask_files(catalogue_path: str, dem: str | None, camera: dict, config:
     """Worker state loaded from files (each worker builds its own terrain and k-d trees)."""
     from datagen.terrain_sampling import load_terrain
 
-    view, _ = read_catalogue_view(catalogue_path)
+    craters, _ = read_catalogue_craters(catalogue_path)
     terrain = load_terrain(catalogue_path, dem=dem) if config.check_terrain_occlusion else None
-    _init_mask_objects(view, Camera.from_dict(camera), config, terrain, images_dir)
+    _init_mask_objects(craters, Camera.from_dict(camera), config, terrain, images_dir)
 
 
 def _mask_item(item: tuple[int, np.ndarray, np.ndarray]) -> tuple[int, str | None, Any]:
@@ -368,7 +340,7 @@ def _mask_item(item: tuple[int, np.ndarray, np.ndarray]) -> tuple[int, str | Non
     return image_id, None, (anns, kept, truth)
 
 
-def write_ground_truth(out_dir: str | Path, poses: PoseSet, camera: Camera, catalogue: CatalogueView,
+def write_ground_truth(out_dir: str | Path, poses: PoseSet, camera: Camera, catalogue: CraterSet,
                        config: MaskConfig, terrain: Any = None, images_dir: str | Path | None = None,
                        progress: bool = True, warn: Callable[[str], None] | None = None, workers: int = 1,
                        executor: str = "process", ray_address: str | None = None,
@@ -448,12 +420,18 @@ def write_ground_truth(out_dir: str | Path, poses: PoseSet, camera: Camera, cata
                       rejected=rejected, runtime_s=time.perf_counter() - started)
 
 
-def read_catalogue_view(path: str | Path) -> tuple[CatalogueView, pa.Table]:
-    """Load a ``catalogue.parquet`` (validated by :func:`catalogue_tools.schema.load_catalogue`)."""
-    from catalogue_tools.schema import load_catalogue
+def read_catalogue_craters(path: str | Path) -> tuple[CraterSet, pa.Table]:
+    """Load a ``catalogue.parquet`` (validated by :func:`catalogue_tools.schema.load_catalogue`).
+
+    Returns
+    -------
+    craters : :func:`catalogue_tools.schema.crater_set` of the table (centres m, ``MOON_FIXED``).
+    table : the validated table.
+    """
+    from catalogue_tools.schema import crater_set, load_catalogue
 
     table = load_catalogue(path)
     if table.num_rows == 0:
         raise InputError(f"{path}: the catalogue has no craters")
-    return CatalogueView.from_table(table), table
+    return crater_set(table), table
 

@@ -27,9 +27,11 @@ from stella.errors import ConfigError
 from stella.geometry import (
     MOON_RADIUS_M,
     boresight_sphere_intersection,
+    latlon_to_unit,
     local_enu_frame,
     matrix_to_quaternion,
     nominal_attitude,
+    unit_vectors,
 )
 from stella.io.readers import PoseSet, poses_from_table, read_camera, read_poses  # noqa: F401 (the readers live in the contract layer)
 
@@ -113,8 +115,7 @@ def sample_random_poses(config: RandomPoseConfig, n_poses: int, rng: np.random.G
     solar = rng.uniform(*config.solar_angle_range_deg, n)
     off_nadir = np.resize(np.asarray(config.off_nadir_deg, dtype=float), n)
 
-    lat_r, lon_r = np.radians(lat), np.radians(lon)
-    up = np.column_stack([np.cos(lat_r) * np.cos(lon_r), np.cos(lat_r) * np.sin(lon_r), np.sin(lat_r)])
+    up = latlon_to_unit(lat, lon)
     frames = local_enu_frame(up) if n else np.zeros((0, 3, 3))
     along = np.cos(heading)[:, None] * frames[:, :, 1] + np.sin(heading)[:, None] * frames[:, :, 0]
     position = (MOON_RADIUS_M + 1000.0 * config.altitude_km) * up
@@ -122,7 +123,7 @@ def sample_random_poses(config: RandomPoseConfig, n_poses: int, rng: np.random.G
     ground, hit = boresight_sphere_intersection(position, R) if n else (np.zeros((0, 3)), np.zeros(0, bool))
     if n and not hit.all():
         raise ValueError("a sampled boresight misses the Moon; lower the off-nadir angles")
-    g_up = ground / np.linalg.norm(ground, axis=1, keepdims=True) if n else ground
+    g_up = unit_vectors(ground) if n else ground
     g_frames = local_enu_frame(g_up) if n else np.zeros((0, 3, 3))
     s_r = np.radians(solar)
     horizontal = np.cos(sun_azimuth)[:, None] * g_frames[:, :, 0] + np.sin(sun_azimuth)[:, None] * g_frames[:, :, 1]

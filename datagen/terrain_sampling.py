@@ -22,7 +22,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from stella.errors import InputError
-from stella.geometry import MOON_RADIUS_M
+from stella.geometry import MOON_RADIUS_M, unit_to_latlon
 from stella.io import cache_dir
 
 
@@ -44,8 +44,7 @@ def heights_at_unit(terrain: Any, points_unit: np.ndarray) -> np.ndarray:
     pts = np.asarray(points_unit, dtype=float)
     if hasattr(terrain, "height_at_unit"):
         return np.asarray(terrain.height_at_unit(pts), dtype=float).reshape(pts.shape[:-1])
-    lat = np.degrees(np.arctan2(pts[..., 2], np.hypot(pts[..., 0], pts[..., 1])))
-    lon = np.degrees(np.arctan2(pts[..., 1], pts[..., 0]))
+    lat, lon = unit_to_latlon(pts)
     return np.asarray(terrain.height_m(lat, lon), dtype=float).reshape(pts.shape[:-1])
 
 

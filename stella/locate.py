@@ -60,9 +60,7 @@ def _sub_catalogue(index, prior: PosePrior, camera: Camera, config: LocateConfig
                                       sigma_pos_m=prior.sigma_pos_m,
                                       sigma_att_deg=math.sqrt(3.0) * prior.sigma_att_deg,
                                       min_axis_px=config.min_axis_px)
-    arrays = index.arrays
-    return CraterSet(arrays.crater_id[rows], arrays.centres_moon[rows], arrays.a_m[rows], arrays.b_m[rows],
-                     arrays.theta_rad[rows])
+    return index.craters.subset(rows)
 
 
 def locate_image(detections: np.ndarray, prior: PosePrior, index, camera: Camera,

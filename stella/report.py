@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 import pyarrow.parquet as pq
 
+from stella.geometry import unit_to_latlon
 from stella.io import atomic_write_text, read_json
 from stella.io.dataset import Dataset
 from stella.io.readers import read_estimates
@@ -290,8 +291,7 @@ def plot_ground_track(errors: dict, dataset: Dataset, path: Path, method: str = 
     if e is not None:
         rows = np.array([lookup[int(i)] for i in e["image_id"]], dtype=np.int64)
         p = poses.position_moon[rows]
-        lat = np.degrees(np.arcsin(p[:, 2] / np.linalg.norm(p, axis=1)))
-        lon = np.degrees(np.arctan2(p[:, 1], p[:, 0]))
+        lat, lon = unit_to_latlon(p)
         err = e["position_error_m"]
         ok = np.isfinite(err)
         if (~ok).any():

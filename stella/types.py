@@ -6,37 +6,9 @@ import dataclasses
 
 import numpy as np
 
+from stella.geometry.craters import CraterSet  # the one crater-array type, here beside the other stage types
 
-@dataclasses.dataclass(frozen=True)
-class CraterSet:
-    """Catalogued craters (a whole catalogue or a visibility sub-catalogue).
-
-    Attributes
-    ----------
-    crater_id : (J,) int64 catalogue identifiers.
-    centres_moon : (J, 3) rim centres, m, Moon-fixed frame.
-    a_m, b_m : (J,) rim semi-axes, m (a >= b).
-    theta_rad : (J,) orientation of the semi-major axis from local East towards North.
-    """
-
-    crater_id: np.ndarray
-    centres_moon: np.ndarray
-    a_m: np.ndarray
-    b_m: np.ndarray
-    theta_rad: np.ndarray
-
-    def __len__(self) -> int:
-        return int(self.crater_id.shape[0])
-
-    def subset(self, index: np.ndarray) -> "CraterSet":
-        """The craters at ``index`` (integer indices or a boolean mask)."""
-        return CraterSet(self.crater_id[index], self.centres_moon[index], self.a_m[index], self.b_m[index],
-                         self.theta_rad[index])
-
-    @property
-    def up(self) -> np.ndarray:
-        """(J, 3) local Up (unit radial) at each centre."""
-        return self.centres_moon / np.linalg.norm(self.centres_moon, axis=-1, keepdims=True)
+__all__ = ["CraterSet", "PosePrior", "PoseEstimate", "failed_estimate"]
 
 
 @dataclasses.dataclass(frozen=True)

@@ -16,11 +16,11 @@ from catalogue_tools.cli import app
 from catalogue_tools.dem import CraterRelief, GriddedDEM, Terrain, crater_depth_m, crater_rim_height_m, embedded_dem, read_dem
 from catalogue_tools.rim import apply_rim_correction, rim_heights_m, rim_sample_points
 from catalogue_tools.robbins import ROBBINS_COLUMNS, RobbinsFilter, read_robbins_csv
-from catalogue_tools.schema import catalogue_arrays, catalogue_table, crater_columns, latlon_to_unit, load_catalogue, meta_path_for
+from catalogue_tools.schema import catalogue_table, crater_columns, crater_set, load_catalogue, meta_path_for
 from catalogue_tools.synthetic import build_synthetic_catalogue, mare_fraction_map
 from stella.cli_support import run_app
 from stella.errors import InputError
-from stella.geometry import MOON_RADIUS_M
+from stella.geometry import MOON_RADIUS_M, latlon_to_unit
 
 # ----------------------------------------------------------------------------------------------
 # Robbins CSV
@@ -155,7 +155,7 @@ def test_load_catalogue_validates(tmp_path):
     good = tmp_path / "good.parquet"
     pq.write_table(table, good)
     loaded = load_catalogue(good)
-    assert catalogue_arrays(loaded).a_m.tolist() == [1000.0, 900.0]
+    assert crater_set(loaded).a_m.tolist() == [1000.0, 900.0]
     pq.write_table(table.drop(["theta_rad"]), tmp_path / "missing.parquet")
     with pytest.raises(InputError, match="missing column 'theta_rad'"):
         load_catalogue(tmp_path / "missing.parquet")
@@ -373,9 +373,9 @@ def test_rim_correction_recovers_known_rim_height(tmp_path):
     assert rim[0] == pytest.approx(150.0 + ridge_m, abs=1.0)
     # Through the catalogue: the centre moves to R + rim height.
     table = apply_rim_correction(small_catalogue(lat0, lon0, 10000.0, 10000.0, 0.0), terrain, progress=False)
-    arrays = catalogue_arrays(table)
-    assert arrays.rim_height_m[0] == pytest.approx(470.0, abs=1.0)
-    assert np.linalg.norm(arrays.centres_moon[0]) == pytest.approx(MOON_RADIUS_M + arrays.rim_height_m[0])
+    rim_height_m = table["rim_height_m"].to_numpy()
+    assert rim_height_m[0] == pytest.approx(470.0, abs=1.0)
+    assert np.linalg.norm(crater_set(table).centres_moon[0]) == pytest.approx(MOON_RADIUS_M + rim_height_m[0])
 
 
 def test_rim_correction_of_catalogue_relief_on_flat_moon():

@@ -14,13 +14,14 @@ import numpy as np
 import pytest
 
 from catalogue_tools.index import CatalogueIndex
-from catalogue_tools.schema import catalogue_arrays, latlon_to_unit
+from catalogue_tools.schema import crater_set
 from catalogue_tools.synthetic import build_synthetic_catalogue
 from stella.geometry import (
     MOON_RADIUS_M,
     Camera,
     axis_angle_to_matrix,
     ellipses_in_image,
+    latlon_to_unit,
     nominal_attitude,
     project_craters,
     project_points,
@@ -93,7 +94,7 @@ def _seen_subset(arrays, rows, position, R, camera, min_axis_px):
 def test_query_never_misses_a_crater_seen_from_the_uncertainty_set(regional, altitude_km, off_nadir_deg, fov_deg,
                                                                    sigma_pos_m, sigma_att_deg, min_axis_px):
     table, index = regional
-    arrays = catalogue_arrays(table)
+    arrays = crater_set(table)
     camera = Camera.from_fov(512, 384, fov_deg)
     rng = np.random.default_rng(int(altitude_km + off_nadir_deg))
     total_seen, total_query = 0, 0
@@ -129,7 +130,7 @@ def test_query_never_misses_a_crater_seen_from_the_uncertainty_set(regional, alt
 def test_query_never_misses_at_the_pole_and_the_antimeridian(region, lat_deg, lon_deg):
     table, _ = build_synthetic_catalogue(seed=2, min_diameter_km=2.0, region=region)
     index = CatalogueIndex(table)
-    arrays = catalogue_arrays(table)
+    arrays = crater_set(table)
     camera = Camera.from_fov(512, 512, 50.0)
     rng = np.random.default_rng(3)
     up = latlon_to_unit(lat_deg, lon_deg)
@@ -150,7 +151,7 @@ def test_query_never_misses_at_the_pole_and_the_antimeridian(region, lat_deg, lo
 
 def test_query_drops_craters_too_small_or_out_of_view(regional):
     table, index = regional
-    arrays = catalogue_arrays(table)
+    arrays = crater_set(table)
     camera = Camera.from_fov(512, 512, 30.0)
     position = (MOON_RADIUS_M + 100e3) * latlon_to_unit(20.0, 30.0)
     east = np.cross([0.0, 0.0, 1.0], position)
@@ -162,7 +163,7 @@ def test_query_drops_craters_too_small_or_out_of_view(regional):
     assert np.all(arrays.a_m[large] > 1000.0)
     # A crater whose rim stays 4 deg (120 km) away from the sub-camera point is never returned
     # (the 30 deg nadir footprint plus the 11 km box reach ~1.3 deg); large basins reach by their rims.
-    distance = np.degrees(np.arccos(np.clip(latlon_to_unit(arrays.lat_deg, arrays.lon_deg)
+    distance = np.degrees(np.arccos(np.clip(latlon_to_unit(table["lat_deg"].to_numpy(), table["lon_deg"].to_numpy())
                                             @ (position / np.linalg.norm(position)), -1, 1)))
     rim_distance = distance - np.degrees(arrays.a_m / MOON_RADIUS_M)
     assert np.all(rim_distance[everything] < 4.0)

@@ -175,8 +175,8 @@ def test_theta_convention_from_x_towards_y():
 @pytest.mark.parametrize("seed,off_nadir", [(0, 0.0), (1, 20.0), (2, 40.0), (3, 65.0)])
 def test_homography_route_equals_rim_point_route(seed, off_nadir):
     scene = make_scene(seed, off_nadir_deg=off_nadir, n_craters=40)
-    rims = rim_points_moon(scene.centres_moon, scene.a_m, scene.b_m, scene.theta_rad, 48)
-    for i in range(len(scene.crater_id)):
+    rims = rim_points_moon(scene.craters.centres_moon, scene.craters.a_m, scene.craters.b_m, scene.craters.theta_rad, 48)
+    for i in range(len(scene.craters.crater_id)):
         px, depth = project_points(rims[i], scene.position_moon, scene.R_moon_from_cam, scene.camera)
         assert np.all(depth > 0)
         fitted, valid = conic_to_ellipse(fit_conic(px))
@@ -191,7 +191,7 @@ def test_homography_route_equals_rim_point_route(seed, off_nadir):
 def test_projected_centre_is_not_the_projected_rim_centre_but_close():
     # A perspective image of a disc centre is not the image-ellipse centre; the offset is small (sub-pixel here).
     scene = make_scene(5, off_nadir_deg=60.0, n_craters=30)
-    px, _ = project_points(scene.centres_moon, scene.position_moon, scene.R_moon_from_cam, scene.camera)
+    px, _ = project_points(scene.craters.centres_moon, scene.position_moon, scene.R_moon_from_cam, scene.camera)
     offset = np.linalg.norm(px - scene.ellipses[:, :2], axis=1)
     assert np.all(offset < 0.1 * scene.ellipses[:, 2])
     assert np.max(offset) > 1e-6

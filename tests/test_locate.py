@@ -31,23 +31,23 @@ from stella.types import CraterSet, PosePrior
 def scene_catalogue(scene, extra: int = 150, seed: int = 0) -> CraterSet:
     """The scene's craters plus distractors around it (not all visible)."""
     rng = np.random.default_rng(seed)
-    up = scene.centres_moon / np.linalg.norm(scene.centres_moon, axis=1, keepdims=True)
+    up = scene.craters.centres_moon / np.linalg.norm(scene.craters.centres_moon, axis=1, keepdims=True)
     pick = rng.integers(0, len(up), extra)
     jitter = rng.normal(0.0, 0.03, (extra, 3))
     dirs = up[pick] + jitter
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     a = np.exp(rng.uniform(np.log(800), np.log(6000), extra))
-    centres = np.concatenate([scene.centres_moon, MOON_RADIUS_M * dirs])
+    centres = np.concatenate([scene.craters.centres_moon, MOON_RADIUS_M * dirs])
     return CraterSet(np.arange(1, len(centres) + 1, dtype=np.int64), centres,
-                     np.concatenate([scene.a_m, a]), np.concatenate([scene.b_m, a * rng.uniform(0.8, 1, extra)]),
-                     np.concatenate([scene.theta_rad, rng.uniform(0, np.pi, extra)]))
+                     np.concatenate([scene.craters.a_m, a]), np.concatenate([scene.craters.b_m, a * rng.uniform(0.8, 1, extra)]),
+                     np.concatenate([scene.craters.theta_rad, rng.uniform(0, np.pi, extra)]))
 
 
 def test_single_crater_position_is_exact_without_noise():
     scene = make_scene(4, off_nadir_deg=50.0, n_craters=20)
-    craters = CraterSet(scene.crater_id, scene.centres_moon, scene.a_m, scene.b_m, scene.theta_rad)
-    positions, valid = positions_from_single_crater(scene.ellipses, scene.centres_moon, craters.up, scene.a_m,
-                                                    scene.b_m, scene.R_moon_from_cam, scene.camera)
+    craters = scene.craters
+    positions, valid = positions_from_single_crater(scene.ellipses, scene.craters.centres_moon, craters.up, scene.craters.a_m,
+                                                    scene.craters.b_m, scene.R_moon_from_cam, scene.camera)
     assert valid.all()
     assert np.max(np.linalg.norm(positions - scene.position_moon, axis=1)) < 1e-3
 
@@ -93,7 +93,7 @@ def test_identification_with_30_percent_spurious_detections():
 
 def test_pose_respects_the_bounds():
     scene = make_scene(3, off_nadir_deg=30.0, n_craters=40)
-    craters = CraterSet(scene.crater_id, scene.centres_moon, scene.a_m, scene.b_m, scene.theta_rad)
+    craters = scene.craters
     # The prior box (5 km, 0.01 deg) does not contain the truth: 8 km off along x, 0.03 deg off in attitude.
     R_prior = scene.R_moon_from_cam @ axis_angle_to_matrix(np.radians([0.03, 0.0, 0.0]))
     prior = PosePrior(scene.position_moon + np.array([8_000.0, 0.0, 0.0]), R_prior, 5_000.0, 0.01)
@@ -107,7 +107,7 @@ def test_pose_respects_the_bounds():
 
 def test_robust_pose_ignores_wrong_correspondences():
     scene = make_scene(9, off_nadir_deg=35.0, n_craters=50)
-    craters = CraterSet(scene.crater_id, scene.centres_moon, scene.a_m, scene.b_m, scene.theta_rad)
+    craters = scene.craters
     detections = scene.ellipses.copy()
     detections[:6, :2] += np.array([12.0, -9.0])  # six wrong matches, 15 px off (within CID's epsilon = 20)
     prior = draw_prior(scene.position_moon, scene.R_moon_from_cam, 11_000.0, 0.02, np.random.default_rng(1))
@@ -123,10 +123,10 @@ def make_mini_dataset(tmp_path, n_images: int = 3):
     """A dataset folder, catalogue and index: a few scenes over one catalogue."""
     scenes = [make_scene(20 + k, off_nadir_deg=25.0 + 15 * k, n_craters=45, lat_deg=5.0, lon_deg=10.0 + 0.7 * k,
                          heading_deg=30.0) for k in range(n_images)]
-    centres = np.concatenate([s.centres_moon for s in scenes])
-    a = np.concatenate([s.a_m for s in scenes])
-    b = np.concatenate([s.b_m for s in scenes])
-    theta = np.concatenate([s.theta_rad for s in scenes])
+    centres = np.concatenate([s.craters.centres_moon for s in scenes])
+    a = np.concatenate([s.craters.a_m for s in scenes])
+    b = np.concatenate([s.craters.b_m for s in scenes])
+    theta = np.concatenate([s.craters.theta_rad for s in scenes])
     up = centres / np.linalg.norm(centres, axis=1, keepdims=True)
     lat, lon = np.degrees(np.arcsin(up[:, 2])), np.degrees(np.arctan2(up[:, 1], up[:, 0]))
     table = catalogue_table(np.arange(len(a), dtype=np.int64) + 100, crater_columns(lat, lon, a, b, theta))
@@ -140,7 +140,7 @@ def make_mini_dataset(tmp_path, n_images: int = 3):
         "image_id": np.arange(n_images, dtype=np.int64), "x_m": pos[:, 0], "y_m": pos[:, 1], "z_m": pos[:, 2],
         "qw": q[:, 0], "qx": q[:, 1], "qy": q[:, 2], "qz": q[:, 3]})
     gt = {k: [] for k in ("image_id", "crater_id", "x_px", "y_px", "a_px", "b_px", "theta_rad")}
-    arrays = index.arrays
+    arrays = index.craters
     for i, s in enumerate(scenes):
         proj = project_craters(arrays.centres_moon, arrays.a_m, arrays.b_m, arrays.theta_rad, s.position_moon,
                                s.R_moon_from_cam, camera)
@@ -253,7 +253,7 @@ def test_chance_matches_do_not_pass_as_an_identification():
 
     camera = Camera.from_fov(256, 256, 60.0)
     scene = make_scene(5, off_nadir_deg=30.0, n_craters=150, camera=camera, axis_px_range=(2.5, 6.0))
-    craters = CraterSet(scene.crater_id, scene.centres_moon, scene.a_m, scene.b_m, scene.theta_rad)
+    craters = scene.craters
     prior = draw_prior(scene.position_moon, scene.R_moon_from_cam, 11_000.0, 0.02, np.random.default_rng(2))
     unscaled = IdentifyConfig(epsilon_focal_px=0.0)  # the paper's 20 px as is
     fake = mirrored_detections(scene.ellipses, camera)[2]  # right sizes and density, wrong geometry

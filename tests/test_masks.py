@@ -17,7 +17,6 @@ from datagen.masks import (
     REJECT_RATIO,
     REJECT_RIM_OUTSIDE,
     REJECT_SMALL,
-    CatalogueView,
     MaskConfig,
     image_ground_truth,
     rasterize_ellipse,
@@ -27,6 +26,7 @@ from datagen.random_poses import pose_table_from_arrays, poses_from_table
 from stella.geometry import (
     MOON_RADIUS_M,
     Camera,
+    CraterSet,
     conic_to_ellipse,
     fit_conic,
     make_scene,
@@ -43,8 +43,8 @@ NO_FILTERS = MaskConfig(min_b_px=0.0, max_axis_ratio=100.0, min_rim_fraction_in_
                         max_emission_angle_deg=90.0, check_terrain_occlusion=False)
 
 
-def scene_catalogue(scene) -> CatalogueView:
-    return CatalogueView.from_arrays(scene.crater_id, scene.centres_moon, scene.a_m, scene.b_m, scene.theta_rad)
+def scene_catalogue(scene) -> CraterSet:
+    return scene.craters
 
 
 @pytest.fixture(scope="module")
@@ -56,8 +56,8 @@ def scene():
 def test_gt_ellipse_equals_conic_fitted_through_projected_rim_points(scene):
     truth = image_ground_truth(scene_catalogue(scene), scene.position_moon, scene.R_moon_from_cam,
                                scene.camera, NO_FILTERS)
-    assert truth.crater_id.tolist() == scene.crater_id.tolist()  # every crater of the scene is visible
-    rims = rim_points_moon(scene.centres_moon, scene.a_m, scene.b_m, scene.theta_rad, n_points=24)
+    assert truth.crater_id.tolist() == scene.craters.crater_id.tolist()  # every crater of the scene is visible
+    rims = rim_points_moon(scene.craters.centres_moon, scene.craters.a_m, scene.craters.b_m, scene.craters.theta_rad, n_points=24)
     for k, ell in enumerate(truth.ellipses):
         px, depth = project_points(rims[k], scene.position_moon, scene.R_moon_from_cam, scene.camera)
         assert (depth > 0).all()
@@ -86,7 +86,7 @@ def test_filters_min_b_and_rim_fraction(scene):
     b = ray @ scene.position_moon
     t = -b - np.sqrt(b * b - (scene.position_moon @ scene.position_moon - MOON_RADIUS_M ** 2))
     centre = scene.position_moon + t * ray
-    edge = CatalogueView.from_arrays([1], [centre], [3000.0], [3000.0], [0.0])
+    edge = CraterSet.from_arrays([1], [centre], [3000.0], [3000.0], [0.0])
     for fraction, kept in ((0.3, True), (0.7, False)):
         config = MaskConfig(min_b_px=0.0, min_rim_fraction_in_image=fraction, max_emission_angle_deg=90.0,
                             check_terrain_occlusion=False)
@@ -111,7 +111,7 @@ def grazing_view(emission_deg: float, distance_m: float = 200e3, radius_m: float
     y = np.cross(z, north)
     y /= np.linalg.norm(y)
     R = np.column_stack([np.cross(y, z), y, z])  # x = y cross z: right-handed
-    return CatalogueView.from_arrays([1], [centre], [radius_m], [radius_m], [0.0]), position, R
+    return CraterSet.from_arrays([1], [centre], [radius_m], [radius_m], [0.0]), position, R
 
 
 GRAZING_CAMERA = Camera.from_fov(128, 128, 60.0)
@@ -173,8 +173,8 @@ def test_crater_hidden_by_terrain_is_rejected():
     cat = scene_catalogue(scene)
     config = MaskConfig(min_b_px=0.0, max_axis_ratio=100.0, max_emission_angle_deg=90.0, check_terrain_occlusion=True,
                         occlusion_height_margin_m=25000.0, occlusion_samples=64)
-    centre_unit = cat.centres_unit[0]
-    towards_camera = scene.position_moon - scene.centres_moon[0]
+    centre_unit = cat.up[0]
+    towards_camera = scene.position_moon - scene.craters.centres_moon[0]
     towards_camera -= (towards_camera @ centre_unit) * centre_unit
     towards_camera /= np.linalg.norm(towards_camera)
     hidden = image_ground_truth(cat, scene.position_moon, scene.R_moon_from_cam, camera, config,

@@ -14,12 +14,12 @@ from stella.od import ODConfig, determine_orbit
 from stella.od.api import fix_scales
 from stella.pose import PoseConfig, ellipse_residuals, estimate_pose, project_matched
 from stella.simulate import DetectionNoise, draw_prior, simulate_detections
-from stella.types import CraterSet, PosePrior, failed_estimate
+from stella.types import PosePrior, failed_estimate
 
 
 def scene_and_craters(seed: int, n: int = 40, off_nadir: float = 40.0):
     scene = make_scene(seed, off_nadir_deg=off_nadir, n_craters=n)
-    craters = CraterSet(scene.crater_id, scene.centres_moon, scene.a_m, scene.b_m, scene.theta_rad)
+    craters = scene.craters
     return scene, craters
 
 

@@ -9,8 +9,8 @@ import torch
 
 from catalogue_tools.dem import CraterRelief, Terrain
 from catalogue_tools.rim import apply_rim_correction
-from catalogue_tools.schema import catalogue_arrays, catalogue_table, crater_columns
-from datagen.masks import CatalogueView, MaskConfig, write_ground_truth
+from catalogue_tools.schema import catalogue_table, crater_columns, crater_set
+from datagen.masks import MaskConfig, write_ground_truth
 from datagen.random_poses import pose_table_from_arrays, poses_from_table
 from datagen.render import RenderConfig, encode_png, lunar_lambert, render_poses, render_view, value_noise
 from stella.geometry import MOON_RADIUS_M, Camera, local_enu_frame, nominal_attitude, project_craters
@@ -25,7 +25,7 @@ def _one_crater_world(a_m: float = 5000.0, b_m: float = 5000.0, theta: float = 0
     terrain = Terrain(dem=None, relief=CraterRelief(cols["lat_deg"], cols["lon_deg"], cols["a_m"], cols["b_m"],
                                                     cols["theta_rad"]))
     table = apply_rim_correction(table, terrain, progress=False)
-    return terrain, catalogue_arrays(table)
+    return terrain, crater_set(table)
 
 
 def _pose(off_nadir_deg: float, heading_deg: float = 0.0, altitude_m: float = 100e3, back_off_m: float = 0.0):
@@ -131,8 +131,7 @@ def test_view_missing_the_moon_is_black_sky_and_has_no_ground_truth(tmp_path):
     assert run.rendered == 1
     png = cv2.imread(str(tmp_path / "images" / "000000.png"), cv2.IMREAD_UNCHANGED)
     assert png.shape == (64, 64) and png.max() == 0
-    view = CatalogueView.from_arrays(cat.crater_id, cat.centres_moon, cat.a_m, cat.b_m, cat.theta_rad)
-    gt = write_ground_truth(tmp_path, poses, camera, view, MaskConfig(), terrain=terrain,
+    gt = write_ground_truth(tmp_path, poses, camera, cat, MaskConfig(), terrain=terrain,
                             images_dir=tmp_path / "images", progress=False)
     assert gt.n_images == 1 and gt.n_annotations == 0
 

@@ -27,7 +27,9 @@ from stella.geometry.conics import (
     rim_points_moon,
 )
 from stella.geometry.constants import MOON_RADIUS_M
+from stella.geometry.craters import CraterSet
 from stella.geometry.distances import ellipse_distance, gaussian_wasserstein_distance, wrap_angle_difference
+from stella.geometry.frames import latlon_to_unit, unit_to_latlon, unit_vectors
 from stella.geometry.kepler import (
     KeplerElements,
     elements_to_state,

@@ -8,9 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-
-def _unit(v: np.ndarray) -> np.ndarray:
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+from stella.geometry.frames import unit_vectors
 
 
 def nominal_attitude(position_moon: np.ndarray, along_track_moon: np.ndarray, off_nadir_rad) -> np.ndarray:
@@ -24,13 +22,13 @@ def nominal_attitude(position_moon: np.ndarray, along_track_moon: np.ndarray, of
     off_nadir_rad : (...) angle between the boresight and nadir, radians.
     """
     r = np.asarray(position_moon, dtype=float)
-    up = _unit(r)
+    up = unit_vectors(r)
     nadir = -up
     along = np.asarray(along_track_moon, dtype=float)
     horizontal = along - np.sum(along * up, axis=-1, keepdims=True) * up
     if np.any(np.linalg.norm(horizontal, axis=-1) <= 1e-12 * np.linalg.norm(along, axis=-1)):
         raise ValueError("along-track direction is parallel to the radius; the attitude is undefined")
-    forward = _unit(horizontal)
+    forward = unit_vectors(horizontal)
     alpha = np.asarray(off_nadir_rad, dtype=float)[..., None]
     c, s = np.cos(alpha), np.sin(alpha)
     z = c * nadir + s * forward
@@ -41,6 +39,6 @@ def nominal_attitude(position_moon: np.ndarray, along_track_moon: np.ndarray, of
 
 def off_nadir_angle(position_moon: np.ndarray, R_moon_from_cam: np.ndarray) -> np.ndarray:
     """Angle between the boresight (third column of ``R_moon_from_cam``) and nadir, radians."""
-    nadir = -_unit(np.asarray(position_moon, dtype=float))
+    nadir = -unit_vectors(np.asarray(position_moon, dtype=float))
     boresight = np.asarray(R_moon_from_cam, dtype=float)[..., :, 2]
     return np.arccos(np.clip(np.sum(nadir * boresight, axis=-1), -1.0, 1.0))

@@ -24,6 +24,7 @@ import numpy as np
 
 from stella.geometry.camera import Camera
 from stella.geometry.constants import MOON_RADIUS_M
+from stella.geometry.frames import unit_vectors
 
 VISIBLE = 0
 BEHIND_CAMERA = 1
@@ -51,7 +52,7 @@ def local_enu_frame(centres_moon: np.ndarray) -> np.ndarray:
     the x axis replaces z as the reference axis (East = unit(x x Up)).
     """
     p = np.atleast_2d(np.asarray(centres_moon, dtype=float))
-    up = p / np.linalg.norm(p, axis=-1, keepdims=True)
+    up = unit_vectors(p)
     east = np.cross(np.array([0.0, 0.0, 1.0]), up)
     norm = np.linalg.norm(east, axis=-1, keepdims=True)
     polar = norm[..., 0] < POLE_THRESHOLD

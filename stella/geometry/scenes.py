@@ -16,30 +16,28 @@ from stella.geometry.attitude import nominal_attitude
 from stella.geometry.camera import Camera
 from stella.geometry.conics import ellipses_in_image, project_craters
 from stella.geometry.constants import MOON_RADIUS_M
+from stella.geometry.craters import CraterSet
+from stella.geometry.frames import latlon_to_unit, unit_vectors
 
 
 @dataclasses.dataclass(frozen=True)
 class SyntheticScene:
-    """A camera, its pose and the craters it sees, with their true image ellipses."""
+    """A camera, its pose and the craters it sees, with their true image ellipses.
+
+    Attributes
+    ----------
+    camera : intrinsics.
+    position_moon : (3,) camera centre, m, ``MOON_FIXED``.
+    R_moon_from_cam : (3, 3) attitude.
+    craters : the K visible craters (ids 1..K).
+    ellipses : (K, 5) their true image ellipses ``x_px, y_px, a_px, b_px, theta_rad``, row for row.
+    """
 
     camera: Camera
     position_moon: np.ndarray
     R_moon_from_cam: np.ndarray
-    crater_id: np.ndarray
-    centres_moon: np.ndarray
-    a_m: np.ndarray
-    b_m: np.ndarray
-    theta_rad: np.ndarray
+    craters: CraterSet
     ellipses: np.ndarray
-
-
-def _unit(v: np.ndarray) -> np.ndarray:
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
-
-
-def _latlon_to_unit(lat_deg: float, lon_deg: float) -> np.ndarray:
-    lat, lon = np.radians(lat_deg), np.radians(lon_deg)
-    return np.array([np.cos(lat) * np.cos(lon), np.cos(lat) * np.sin(lon), np.sin(lat)])
 
 
 def make_scene(seed: int, altitude_m: float = 100e3, off_nadir_deg: float = 30.0, n_craters: int = 80,
@@ -67,8 +65,8 @@ def make_scene(seed: int, altitude_m: float = 100e3, off_nadir_deg: float = 30.0
     lon = float(rng.uniform(-180.0, 180.0)) if lon_deg is None else float(lon_deg)
     heading = float(rng.uniform(0.0, 360.0)) if heading_deg is None else float(heading_deg)
 
-    up = _latlon_to_unit(lat, lon)
-    east = _unit(np.cross([0.0, 0.0, 1.0], up)) if abs(lat) < 89.999 else np.array([0.0, 1.0, 0.0])
+    up = latlon_to_unit(lat, lon)
+    east = unit_vectors(np.cross([0.0, 0.0, 1.0], up)) if abs(lat) < 89.999 else np.array([0.0, 1.0, 0.0])
     north = np.cross(up, east)
     h = np.radians(heading)
     along = np.cos(h) * north + np.sin(h) * east
@@ -82,7 +80,7 @@ def make_scene(seed: int, altitude_m: float = 100e3, off_nadir_deg: float = 30.0
         pixels = np.column_stack([rng.uniform(0, camera.width_px - 1, m), rng.uniform(0, camera.height_px - 1, m)])
         rays_cam = np.column_stack([(pixels[:, 0] - camera.cx_px) / camera.fx_px,
                                     (pixels[:, 1] - camera.cy_px) / camera.fy_px, np.ones(m)])
-        rays = _unit(rays_cam @ R.T)
+        rays = unit_vectors(rays_cam @ R.T)
         b = rays @ position
         disc = b * b - (position @ position - moon_radius_m ** 2)
         hit = disc > 0
@@ -99,11 +97,11 @@ def make_scene(seed: int, altitude_m: float = 100e3, off_nadir_deg: float = 30.0
         total += int(ok.sum())
         if total >= n_craters:
             break
-    craters = np.concatenate(kept)[:n_craters]
-    if craters.shape[0] < n_craters:
-        raise ValueError(f"could only place {craters.shape[0]} of {n_craters} visible craters in the scene")
-    centres, a_m, b_m, theta = craters[:, :3], craters[:, 3], craters[:, 4], craters[:, 5]
+    placed = np.concatenate(kept)[:n_craters]
+    if placed.shape[0] < n_craters:
+        raise ValueError(f"could only place {placed.shape[0]} of {n_craters} visible craters in the scene")
+    centres, a_m, b_m, theta = placed[:, :3], placed[:, 3], placed[:, 4], placed[:, 5]
     proj = project_craters(centres, a_m, b_m, theta, position, R, camera, moon_radius_m)
-    return SyntheticScene(camera=camera, position_moon=position, R_moon_from_cam=R,
-                          crater_id=np.arange(1, n_craters + 1, dtype=np.int64), centres_moon=centres,
-                          a_m=a_m, b_m=b_m, theta_rad=theta, ellipses=proj.ellipses)
+    craters = CraterSet(np.arange(1, n_craters + 1, dtype=np.int64), centres, a_m, b_m, theta)
+    return SyntheticScene(camera=camera, position_moon=position, R_moon_from_cam=R, craters=craters,
+                          ellipses=proj.ellipses)

@@ -75,6 +75,7 @@ import spiceypy
 from spiceypy.utils.exceptions import SpiceyError
 
 from stella.errors import SpiceError
+from stella.geometry import unit_vectors
 from stella.io import cache_dir, sha256_file
 
 __all__ = [
@@ -600,7 +601,7 @@ class SpicePool:
         Moon; it differs from the geometric direction by ~1e-4 deg.
         """
         positions = self.body_position_m("SUN", "MOON", et_s, frame or self.moon_frame, aberration)
-        return positions / np.linalg.norm(positions, axis=1, keepdims=True)
+        return unit_vectors(positions)
 
 
 # --------------------------------------------------------------------------------------------
