@@ -82,7 +82,11 @@ class ScheduleConfig:
 
 @dataclass(frozen=True)
 class CameraConfig:
-    """Pinhole camera (horizontal field of view) and its fixed forward off-nadir angle."""
+    """Pinhole camera (horizontal field of view) and its fixed forward off-nadir angle.
+
+    The one camera config: ``datagen orbit`` uses all four fields, ``datagen dataset`` the
+    intrinsics (random poses draw their off-nadir angles from ``poses.random.off_nadir_deg``).
+    """
 
     width_px: int = 1024
     height_px: int = 1024

@@ -30,6 +30,7 @@ from typing import Any, Literal, Sequence
 import numpy as np
 import pyarrow as pa
 
+from datagen.config import CameraConfig
 from datagen.masks import MaskConfig, read_catalogue_craters, write_ground_truth
 from datagen.random_poses import RandomPoseConfig, sample_random_poses
 from datagen.render import RenderConfig, render_poses
@@ -42,21 +43,6 @@ from stella.io.readers import poses_from_table, read_camera, read_poses
 
 #: Catalogues larger than this are referenced by path in the manifest instead of copied.
 COPY_CATALOGUE_MAX_BYTES = 200 * 1024 * 1024
-
-
-@dataclass(frozen=True)
-class CameraSpec:
-    """Pinhole camera of random-pose datasets (orbit datasets take the orbit config's camera)."""
-
-    width_px: int = 1024
-    height_px: int = 1024
-    fov_deg: float = 60.0
-
-    def validate(self) -> None:
-        if self.width_px <= 0 or self.height_px <= 0:
-            raise ConfigError(f"field 'camera.width_px/height_px', value {self.width_px}x{self.height_px}: must be positive")
-        if not 0 < self.fov_deg < 180:
-            raise ConfigError(f"field 'camera.fov_deg', value {self.fov_deg!r}: must lie in (0, 180)")
 
 
 @dataclass(frozen=True)
@@ -108,7 +94,9 @@ class DatasetConfig:
     seed: int = 0
     #: Use only the first ``limit`` poses (None: all).
     limit: int | None = None
-    camera: CameraSpec = field(default_factory=CameraSpec)
+    #: Intrinsics of random-pose datasets (their off-nadir angles come from ``poses.random``;
+    #: orbit datasets take the orbit config's camera).
+    camera: CameraConfig = field(default_factory=CameraConfig)
     poses: PoseSource = field(default_factory=PoseSource)
     catalogue: CatalogueSource = field(default_factory=CatalogueSource)
     render: RenderConfig = field(default_factory=RenderConfig)
