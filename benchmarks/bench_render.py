@@ -21,8 +21,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from catalogue_tools.build import SyntheticWorldConfig, synthetic_catalogue_path
 from datagen.render import RenderConfig, render_view
-from datagen.terrain_sampling import SyntheticWorldConfig, load_terrain, synthetic_catalogue_path
+from datagen.terrain_sampling import load_terrain
 from stella.geometry import MOON_RADIUS_M, Camera, local_enu_frame, nominal_attitude
 
 

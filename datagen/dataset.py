@@ -12,7 +12,7 @@ the manifest when it is large). Configs (``configs/``):
 * ``smoke.yaml``: a dozen 256 x 256 images over a small synthetic region, in well under a minute.
 
 When ``catalogue.path`` is null the embedded synthetic world is used
-(:func:`datagen.terrain_sampling.synthetic_catalogue_path`, cached). Every step is resumable:
+(:func:`catalogue_tools.build.synthetic_catalogue_path`, cached). Every step is resumable:
 poses are regenerated deterministically from the seed, an existing image is kept only when it was
 drawn from the same pose, camera, catalogue and render settings and is a whole PNG (else redrawn;
 ``--force`` redraws all), images of poses no longer in the set are removed, and the ground truth
@@ -30,11 +30,12 @@ from typing import Any, Literal, Sequence
 import numpy as np
 import pyarrow as pa
 
+from catalogue_tools.build import SyntheticWorldConfig, synthetic_catalogue_path
 from datagen.config import CameraConfig
 from datagen.masks import MaskConfig, read_catalogue_craters, write_ground_truth
 from datagen.random_poses import RandomPoseConfig, sample_random_poses
 from datagen.render import RenderConfig, render_poses
-from datagen.terrain_sampling import SyntheticWorldConfig, load_terrain, synthetic_catalogue_path
+from datagen.terrain_sampling import load_terrain
 from stella.config import load_config, to_mapping
 from stella.errors import ConfigError, InputError
 from stella.geometry import Camera
