@@ -7,6 +7,7 @@ from typing import List, Optional
 
 import typer
 
+from datagen import cli_images
 from stella.cli_support import make_main
 
 app = typer.Typer(help="Generate datasets: orbit poses, rendered images, ground-truth ellipses and masks.",
@@ -43,9 +44,7 @@ def orbit_command(
                f"{per_orbit['orbits_complete']} complete orbits; wrote {out} in {manifest['runtime_s']:.1f} s")
 
 
-from datagen import cli_images  # noqa: E402
-
-cli_images.register(app)
+cli_images.register(app)  # render, masks, dataset, preview (after orbit in --help)
 
 main = make_main(app)
 

@@ -7,6 +7,7 @@ from typing import List, Optional
 
 import typer
 
+from stella import cli_locate
 from stella.cli_support import make_main
 
 app = typer.Typer(help="Crater-based navigation: identify craters, estimate poses, determine the orbit, evaluate.",
@@ -158,8 +159,6 @@ def evaluate_command(
                f"{', '.join(result.stages_run) or 'none (all up to date)'}")
 
 
-from stella.cli_locate import register as _register_locate  # noqa: E402
-
-_register_locate(app)
+cli_locate.register(app)  # locate, simulate-detections, metrics, make-priors (after od, detect, evaluate in --help)
 
 main = make_main(app)
