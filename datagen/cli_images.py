@@ -14,18 +14,8 @@ from typing import List, Optional
 
 import typer
 
-from stella.config import load_config, to_mapping
-from stella.errors import InputError
-from stella.io import atomic_write_json, build_manifest, check_writable
-
-
-def _camera_for(poses_path: Path, camera_path: Optional[Path]):
-    from stella.io.readers import read_camera
-
-    path = camera_path if camera_path is not None else poses_path.parent / "camera.json"
-    if not path.is_file():
-        raise InputError(f"{path}: camera.json not found (pass --camera)")
-    return read_camera(path), path
+from stella.config import load_config
+from stella.io import check_writable
 
 
 def render_command(
@@ -47,39 +37,13 @@ def render_command(
     limit: Optional[int] = typer.Option(None, "--limit", min=0, help="Render only the first N poses."),
 ) -> None:
     """Render every pose (resumable: an existing image is kept only if it was drawn from the same inputs)."""
-    from datagen.render import RenderConfig, render_poses
-    from stella.io.readers import read_poses
+    from datagen.render import RenderConfig, render_images
 
     check_writable(out, "--out", kind="dir")
     render_config = load_config(RenderConfig, config, overrides)
-    pose_set = read_poses(poses)
-    if limit is not None:
-        pose_set = pose_set.take(list(range(min(limit, len(pose_set)))))
-    cam, cam_path = _camera_for(poses, camera)
-    if catalogue is not None and not catalogue.is_file():
-        raise InputError(f"{catalogue}: catalogue file not found")
-    if catalogue is not None:
-        from stella.io import read_table
-        from stella.io.readers import validate_catalogue
-
-        validate_catalogue(read_table(catalogue), source=catalogue)
-    if dem is not None and not dem.is_file():
-        raise InputError(f"--dem, {str(dem)!r}: DEM file not found")
-    result = render_poses(pose_set, cam, str(catalogue) if catalogue else None, str(out), render_config,
-                          force=force, workers=workers, executor="ray" if ray else executor, ray_address=ray_address,
-                          dem=str(dem) if dem else None)
-    out.mkdir(parents=True, exist_ok=True)
-    inputs = {"poses": poses, "camera": cam_path}
-    if catalogue is not None:
-        inputs["catalogue"] = catalogue
-    if dem is not None:
-        inputs["dem"] = dem
-    atomic_write_json(out / "render_manifest.json", build_manifest(
-        "datagen render", config=to_mapping(render_config), seeds={"render": render_config.seed}, inputs=inputs,
-        counts={"rendered": result.rendered, "kept_existing": result.skipped_existing, "failed": len(result.failed),
-                "redrawn_existing": len(result.redrawn)},
-        redrawn={f"{k:06d}": v for k, v in result.redrawn.items()},
-        seconds_per_image=result.seconds_per_image, wall_s=result.wall_s, workers=workers))
+    result = render_images(poses, out, render_config, camera_path=camera, catalogue_path=catalogue, dem=dem,
+                           limit=limit, force=force, workers=workers, executor="ray" if ray else executor,
+                           ray_address=ray_address)
     rate = f" ({result.seconds_per_image:.2f} s/image)" if result.rendered else ""
     redrawn = f" ({len(result.redrawn)} existing ones redrawn: {_first_reason(result.redrawn)})" if result.redrawn else ""
     typer.echo(f"rendered {result.rendered} images{rate}{redrawn}, "
@@ -102,28 +66,13 @@ def masks_command(
     dem: Optional[Path] = typer.Option(None, "--dem", help="Base DEM for the line-of-sight test."),
 ) -> None:
     """Project the catalogue with the true poses: gt_ellipses.parquet and COCO annotations.json."""
-    from datagen.masks import MaskConfig, read_catalogue_craters, write_ground_truth
-    from datagen.terrain_sampling import load_terrain
-    from stella.io.dataset import Dataset
+    from datagen.masks import MaskConfig, write_masks
 
     mask_config = load_config(MaskConfig, config, overrides)
-    folder = Dataset(dataset)
     for name in ("gt_ellipses.parquet", "annotations.json", "masks_manifest.json"):
         check_writable(dataset / name, "--dataset")
-    poses, camera = folder.poses, folder.camera
-    craters, _ = read_catalogue_craters(catalogue)
-    terrain = load_terrain(str(catalogue), dem=str(dem) if dem else None) if mask_config.check_terrain_occlusion else None
-    images_dir = images if images is not None else dataset / "images"
-    if not images_dir.is_dir():
-        typer.echo(f"note: {images_dir} not found; writing ground truth for every pose", err=True)
-    result = write_ground_truth(dataset, poses, camera, craters, mask_config, terrain=terrain, images_dir=images_dir)
-    atomic_write_json(dataset / "masks_manifest.json", build_manifest(
-        "datagen masks", config=to_mapping(mask_config),
-        inputs={"poses": dataset / "poses.parquet", "camera": dataset / "camera.json", "catalogue": catalogue},
-        counts={"images": result.n_images, "annotations": result.n_annotations,
-                "skipped_images": len(result.skipped_images)},
-        rejected=result.rejected, skipped_images={str(k): v for k, v in result.skipped_images.items()},
-        runtime_s=result.runtime_s))
+    result = write_masks(dataset, catalogue, mask_config, images_dir=images, dem=dem,
+                         note=lambda line: typer.echo(line, err=True))
     typer.echo(f"{result.n_annotations} craters in {result.n_images} images "
                f"({len(result.skipped_images)} images skipped) -> {dataset / 'gt_ellipses.parquet'}, "
                f"{dataset / 'annotations.json'}")

@@ -435,3 +435,50 @@ def read_catalogue_craters(path: str | Path) -> tuple[CraterSet, pa.Table]:
         raise InputError(f"{path}: the catalogue has no craters")
     return crater_set(table), table
 
+
+
+def write_masks(dataset_dir: str | Path, catalogue_path: str | Path, config: MaskConfig,
+                images_dir: str | Path | None = None, dem: str | Path | None = None, progress: bool = True,
+                warn: Callable[[str], None] | None = None, note: Callable[[str], None] | None = None) -> MaskResult:
+    """``datagen masks``: ground truth of a dataset folder's poses and its ``masks_manifest.json``.
+
+    Parameters
+    ----------
+    dataset_dir : folder with ``poses.parquet`` (camera centres m, attitudes ``R_moon_from_cam``,
+        ``MOON_FIXED``) and ``camera.json`` (pixels); ``gt_ellipses.parquet``, ``annotations.json``
+        and ``masks_manifest.json`` (config, input hashes, counts, rejections) are written there.
+    catalogue_path : ``catalogue.parquet`` to project (rim centres m in ``MOON_FIXED``).
+    config : the filters.
+    images_dir : images to check (default ``dataset_dir/images``; when that folder is absent,
+        ground truth for every pose; see :func:`write_ground_truth`).
+    dem : base DEM for the line-of-sight test (default: the catalogue's own).
+    progress, warn : :func:`write_ground_truth`.
+    note : called with one line when the images folder is absent, once the inputs have been read.
+
+    Returns
+    -------
+    MaskResult : counts, skipped images, rejections per filter.
+    """
+    from datagen.terrain_sampling import load_terrain
+    from stella.config import to_mapping
+    from stella.io import build_manifest
+    from stella.io.dataset import Dataset
+
+    folder = Dataset(dataset_dir)
+    dataset = folder.root
+    poses, camera = folder.poses, folder.camera
+    craters, _ = read_catalogue_craters(catalogue_path)
+    terrain = load_terrain(str(catalogue_path), dem=str(dem) if dem else None) if config.check_terrain_occlusion else None
+    images = Path(images_dir) if images_dir is not None else dataset / "images"
+    if note is not None and not images.is_dir():
+        note(f"note: {images} not found; writing ground truth for every pose")
+    result = write_ground_truth(dataset, poses, camera, craters, config, terrain=terrain, images_dir=images,
+                                progress=progress, warn=warn)
+    atomic_write_json(dataset / "masks_manifest.json", build_manifest(
+        "datagen masks", config=to_mapping(config),
+        inputs={"poses": dataset / "poses.parquet", "camera": dataset / "camera.json", "catalogue": catalogue_path},
+        counts={"images": result.n_images, "annotations": result.n_annotations,
+                "skipped_images": len(result.skipped_images)},
+        rejected=result.rejected, skipped_images={str(k): v for k, v in result.skipped_images.items()},
+        runtime_s=result.runtime_s))
+    return result

@@ -37,6 +37,7 @@ import dataclasses
 import math
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
@@ -727,8 +728,6 @@ def render_poses(poses: Any, camera: Camera, catalogue_path: str | None, out_dir
     (``workers=1``), and ``terrain_key`` then names it in the fingerprints (default: the catalogue
     and DEM hashes).
     """
-    from pathlib import Path
-
     from tqdm import tqdm
 
     from stella.io.runner import run_items
@@ -796,3 +795,63 @@ def render_poses(poses: Any, camera: Camera, catalogue_path: str | None, out_dir
     return RenderRunResult(rendered=len(seconds), skipped_existing=skipped, failed=failed,
                            seconds_per_image=float(np.mean(seconds)) if seconds else float("nan"),
                            wall_s=time.perf_counter() - started, redrawn=redrawn)
+
+
+def render_images(poses_path: str | Path, out_dir: str | Path, config: RenderConfig,
+                  camera_path: str | Path | None = None, catalogue_path: str | Path | None = None,
+                  dem: str | Path | None = None, limit: int | None = None, force: bool = False, workers: int = 1,
+                  executor: str = "process", ray_address: str | None = None,
+                  progress: bool = True) -> RenderRunResult:
+    """``datagen render``: render the poses of a ``poses.parquet`` and write ``render_manifest.json``.
+
+    Parameters
+    ----------
+    poses_path : ``poses.parquet`` (camera centres m and attitudes ``R_moon_from_cam`` in
+        ``MOON_FIXED``, unit Sun directions).
+    out_dir : output folder; images go to ``out_dir/images/{image_id:06d}.png`` and the manifest
+        (config, seeds, input hashes, counts) to ``out_dir/render_manifest.json``.
+    config : the render settings.
+    camera_path : ``camera.json`` (pixels; default: beside ``poses_path``).
+    catalogue_path : ``catalogue.parquet`` whose terrain is drawn (None: the bare sphere or ``dem``).
+    dem : base DEM instead of the catalogue's own.
+    limit : render only the first ``limit`` poses (None: all).
+    force, workers, executor, ray_address, progress : :func:`render_poses`.
+
+    Returns
+    -------
+    RenderRunResult : counts, failures, redrawn images and timings of :func:`render_poses`.
+    """
+    from stella.config import to_mapping
+    from stella.io import atomic_write_json, build_manifest, read_table
+    from stella.io.readers import read_camera, read_poses, validate_catalogue
+
+    poses_path, out = Path(poses_path), Path(out_dir)
+    pose_set = read_poses(poses_path)
+    if limit is not None:
+        pose_set = pose_set.take(list(range(min(limit, len(pose_set)))))
+    camera_path = Path(camera_path) if camera_path is not None else poses_path.parent / "camera.json"
+    if not camera_path.is_file():
+        raise InputError(f"{camera_path}: camera.json not found (pass --camera)")
+    camera = read_camera(camera_path)
+    if catalogue_path is not None:
+        if not Path(catalogue_path).is_file():
+            raise InputError(f"{catalogue_path}: catalogue file not found")
+        validate_catalogue(read_table(catalogue_path), source=catalogue_path)
+    if dem is not None and not Path(dem).is_file():
+        raise InputError(f"--dem, {str(dem)!r}: DEM file not found")
+    result = render_poses(pose_set, camera, str(catalogue_path) if catalogue_path else None, str(out), config,
+                          force=force, workers=workers, executor=executor, ray_address=ray_address,
+                          dem=str(dem) if dem else None, progress=progress)
+    out.mkdir(parents=True, exist_ok=True)
+    inputs: dict[str, Any] = {"poses": poses_path, "camera": camera_path}
+    if catalogue_path is not None:
+        inputs["catalogue"] = catalogue_path
+    if dem is not None:
+        inputs["dem"] = dem
+    atomic_write_json(out / "render_manifest.json", build_manifest(
+        "datagen render", config=to_mapping(config), seeds={"render": config.seed}, inputs=inputs,
+        counts={"rendered": result.rendered, "kept_existing": result.skipped_existing, "failed": len(result.failed),
+                "redrawn_existing": len(result.redrawn)},
+        redrawn={f"{k:06d}": v for k, v in result.redrawn.items()},
+        seconds_per_image=result.seconds_per_image, wall_s=result.wall_s, workers=workers))
+    return result

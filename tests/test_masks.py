@@ -21,6 +21,7 @@ from datagen.masks import (
     image_ground_truth,
     rasterize_ellipse,
     write_ground_truth,
+    write_masks,
 )
 from datagen.random_poses import pose_table_from_arrays, poses_from_table
 from stella.geometry import (
@@ -43,10 +44,6 @@ NO_FILTERS = MaskConfig(min_b_px=0.0, max_axis_ratio=100.0, min_rim_fraction_in_
                         max_emission_angle_deg=90.0, check_terrain_occlusion=False)
 
 
-def scene_catalogue(scene) -> CraterSet:
-    return scene.craters
-
-
 @pytest.fixture(scope="module")
 def scene():
     return make_scene(7, off_nadir_deg=45.0, n_craters=40, camera=Camera.from_fov(128, 128, 60.0),
@@ -54,7 +51,7 @@ def scene():
 
 
 def test_gt_ellipse_equals_conic_fitted_through_projected_rim_points(scene):
-    truth = image_ground_truth(scene_catalogue(scene), scene.position_moon, scene.R_moon_from_cam,
+    truth = image_ground_truth(scene.craters, scene.position_moon, scene.R_moon_from_cam,
                                scene.camera, NO_FILTERS)
     assert truth.crater_id.tolist() == scene.craters.crater_id.tolist()  # every crater of the scene is visible
     rims = rim_points_moon(scene.craters.centres_moon, scene.craters.a_m, scene.craters.b_m, scene.craters.theta_rad, n_points=24)
@@ -70,7 +67,7 @@ def test_gt_ellipse_equals_conic_fitted_through_projected_rim_points(scene):
 
 
 def test_filters_min_b_and_rim_fraction(scene):
-    cat = scene_catalogue(scene)
+    cat = scene.craters
     all_truth = image_ground_truth(cat, scene.position_moon, scene.R_moon_from_cam, scene.camera, NO_FILTERS)
     small = MaskConfig(min_b_px=6.0, max_axis_ratio=100.0, min_rim_fraction_in_image=0.0,
                        max_emission_angle_deg=90.0, check_terrain_occlusion=False)
@@ -170,7 +167,7 @@ def test_crater_hidden_by_terrain_is_rejected():
     camera = Camera.from_fov(128, 128, 60.0)
     scene = make_scene(3, off_nadir_deg=60.0, n_craters=1, camera=camera, lat_deg=0.0, lon_deg=0.0,
                        heading_deg=90.0, axis_px_range=(8.0, 9.0))
-    cat = scene_catalogue(scene)
+    cat = scene.craters
     config = MaskConfig(min_b_px=0.0, max_axis_ratio=100.0, max_emission_angle_deg=90.0, check_terrain_occlusion=True,
                         occlusion_height_margin_m=25000.0, occlusion_samples=64)
     centre_unit = cat.up[0]
@@ -188,7 +185,7 @@ def test_crater_hidden_by_terrain_is_rejected():
 def _write(tmp_path, scene, poses_R=None, images_dir=None, warn=None):
     R = scene.R_moon_from_cam if poses_R is None else poses_R
     poses = poses_from_table(pose_table_from_arrays([5], scene.position_moon[None], R[None]))
-    return write_ground_truth(tmp_path, poses, scene.camera, scene_catalogue(scene), NO_FILTERS,
+    return write_ground_truth(tmp_path, poses, scene.camera, scene.craters, NO_FILTERS,
                               images_dir=images_dir, progress=False, warn=warn)
 
 
@@ -252,7 +249,7 @@ def test_missing_or_corrupt_external_images_are_named_and_skipped(tmp_path, scen
     poses = poses_from_table(pose_table_from_arrays(ids, np.repeat(scene.position_moon[None], 4, 0),
                                                     np.repeat(scene.R_moon_from_cam[None], 4, 0)))
     messages: list[str] = []
-    result = write_ground_truth(tmp_path, poses, scene.camera, scene_catalogue(scene), NO_FILTERS,
+    result = write_ground_truth(tmp_path, poses, scene.camera, scene.craters, NO_FILTERS,
                                 images_dir=images, progress=False, warn=messages.append)
     assert sorted(result.skipped_images) == [2, 3, 4]
     assert any("000002.png" in m and "truncated PNG" in m for m in messages)
@@ -262,3 +259,27 @@ def test_missing_or_corrupt_external_images_are_named_and_skipped(tmp_path, scen
     assert [im["id"] for im in coco["images"]] == [1]
     assert "libpng" not in capfd.readouterr().err  # the damaged PNG never reached libpng
     assert set(read_table(tmp_path / "gt_ellipses.parquet")["image_id"].to_pylist()) == {1}
+
+
+def test_write_masks_alone_writes_the_masks_manifest(tmp_path, scene):
+    # The library call leaves the folder `datagen masks` leaves: ground truth and masks_manifest.json.
+    from catalogue_tools.schema import catalogue_table, crater_columns
+    from stella.geometry import unit_to_latlon
+    from stella.io import atomic_write_json, atomic_write_table, read_json, sha256_file
+
+    craters = scene.craters
+    lat, lon = unit_to_latlon(craters.centres_moon)
+    rim = np.linalg.norm(craters.centres_moon, axis=1) - MOON_RADIUS_M
+    atomic_write_table(tmp_path / "catalogue.parquet", catalogue_table(
+        craters.crater_id, crater_columns(lat, lon, craters.a_m, craters.b_m, craters.theta_rad, rim)))
+    atomic_write_table(tmp_path / "poses.parquet",
+                       pose_table_from_arrays([5], scene.position_moon[None], scene.R_moon_from_cam[None]))
+    atomic_write_json(tmp_path / "camera.json", scene.camera.to_dict())
+    result = write_masks(tmp_path, tmp_path / "catalogue.parquet", NO_FILTERS, progress=False)
+    manifest = read_json(tmp_path / "masks_manifest.json")
+    assert result.n_images == 1 and result.n_annotations == len(craters)  # every crater of the scene is seen
+    assert manifest["stage"] == "datagen masks"
+    assert manifest["counts"] == {"images": 1, "annotations": len(craters), "skipped_images": 0}
+    assert manifest["config"]["min_b_px"] == 0.0
+    assert manifest["inputs"]["catalogue"]["sha256"] == sha256_file(tmp_path / "catalogue.parquet")
+    assert read_table(tmp_path / "gt_ellipses.parquet")["crater_id"].to_pylist() == craters.crater_id.tolist()

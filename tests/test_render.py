@@ -12,7 +12,7 @@ from catalogue_tools.rim import apply_rim_correction
 from catalogue_tools.schema import catalogue_table, crater_columns, crater_set
 from datagen.masks import MaskConfig, write_ground_truth
 from datagen.random_poses import pose_table_from_arrays, poses_from_table
-from datagen.render import RenderConfig, encode_png, lunar_lambert, render_poses, render_view, value_noise
+from datagen.render import RenderConfig, encode_png, lunar_lambert, render_images, render_poses, render_view, value_noise
 from stella.geometry import MOON_RADIUS_M, Camera, local_enu_frame, nominal_attitude, project_craters
 
 CLEAN = RenderConfig(roughness_octaves=0, albedo_variation=0.0, grid_margin_px=16, terrain_step_px=1)
@@ -185,3 +185,19 @@ def test_render_config_rejects_bad_values(bad):
 
     with pytest.raises(ConfigError, match=list(bad)[0]):
         from_mapping(RenderConfig, bad)
+
+
+def test_render_images_alone_writes_the_render_manifest(tmp_path):
+    # The library call leaves the folder `datagen render` leaves: images and render_manifest.json.
+    from stella.io import atomic_write_json, atomic_write_table, read_json, sha256_file
+
+    camera = Camera.from_fov(32, 32, 20.0)
+    position, R, east, north, up = _pose(20.0)
+    atomic_write_table(tmp_path / "poses.parquet", pose_table_from_arrays([3], position[None], R[None], up[None]))
+    atomic_write_json(tmp_path / "camera.json", camera.to_dict())
+    result = render_images(tmp_path / "poses.parquet", tmp_path / "run", CLEAN, progress=False)
+    manifest = read_json(tmp_path / "run" / "render_manifest.json")
+    assert result.rendered == 1 and (tmp_path / "run" / "images" / "000003.png").is_file()
+    assert manifest["stage"] == "datagen render" and manifest["counts"]["rendered"] == 1
+    assert manifest["config"]["grid_margin_px"] == 16
+    assert manifest["inputs"]["camera"]["sha256"] == sha256_file(tmp_path / "camera.json")
