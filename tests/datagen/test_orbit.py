@@ -46,7 +46,7 @@ from stella.geometry import (
 from stella.io import read_table
 from stella.io.spice import kernel_pool
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 REFERENCE_CONFIG = REPO / "configs" / "cresent365.yaml"
 # DE421: GMB / (1 + EMRAT) (DOMAIN.md section 11), m^3/s^2.
 MU_MOON = 4902.800076e9

@@ -120,7 +120,7 @@ def test_workers_die_when_their_parent_is_killed_with_sigkill(tmp_path):
     script.write_text(_PARENT)
     pids = tmp_path / "pids"
     pids.mkdir()
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).resolve().parents[1]),
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).resolve().parents[2]),
                                                        os.environ.get("PYTHONPATH", "")]))
     parent = subprocess.Popen([sys.executable, str(script), str(pids)], env=env)
     try:

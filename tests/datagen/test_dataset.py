@@ -19,7 +19,7 @@ from stella.geometry import MOON_RADIUS_M, boresight_sphere_intersection, off_na
 from stella.io import read_table
 from stella.io.spice import kernel_pool
 
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 
 # Pose tables stamp et_s through the SPICE pool in-process: build the default kernels into a
 # fresh cache folder (tests/conftest.py), never the user's.

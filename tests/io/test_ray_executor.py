@@ -10,7 +10,7 @@ import pytest
 
 ray = pytest.importorskip("ray")
 
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 TINY = ["camera.width_px=48", "camera.height_px=48", "poses.count=3", "catalogue.synthetic.region_deg=[-5,5,-5,5]",
         "catalogue.synthetic.min_diameter_km=4.0", "masks.min_b_px=1.0"]
 
