@@ -74,7 +74,18 @@ def parse_region(text: str | None) -> tuple[float, float, float, float] | None:
 def build_catalogue(config: BuildConfig, progress: bool = True) -> dict[str, Any]:
     """Build the catalogue named by ``config`` and write it with its ``catalogue.meta.json``.
 
-    Returns the meta dict (also written to disk).
+    Parameters
+    ----------
+    config : source (``robbins`` CSV or ``synthetic`` world), output path, diameter bounds (km),
+        region (lat/lon degrees), DEM and rim-correction settings.
+    progress : show progress bars.
+
+    Returns
+    -------
+    dict : the meta written to ``catalogue.meta.json`` (frame, counts, rim heights in m, timings).
+        The table (schema :mod:`catalogue_tools.schema`): one row per crater, rim centre
+        ``x_m, y_m, z_m`` in ``MOON_FIXED`` (the Robbins catalogue's ``MOON_ME``), semi-axes m,
+        ``theta_rad`` from local East towards North, ``lat_deg, lon_deg`` planetocentric.
     """
     if config.source not in SOURCES:
         raise InputError(f"--source {config.source!r}: expected one of {', '.join(SOURCES)}")

@@ -265,6 +265,21 @@ def run_orbit(config: OrbitConfig, out_dir: str | Path, config_path: str | Path 
     Files: ``poses.parquet`` (kept poses), ``poses.csv`` and ``poses.fli`` (PANGU flight file)
     unless switched off in ``output``, ``camera.json``, and ``manifest.json`` last (its presence
     means the folder is complete).
+
+    Parameters
+    ----------
+    config : the resolved orbit config: elements (km, deg) in ``ORBIT_INERTIAL`` or ``J2000`` at
+        the schedule's start (UTC), the imaging step (s) and duration (days), the camera (pixels,
+        field of view and off-nadir angle in deg), the Sun filter (deg) and the SPICE kernels.
+    out_dir : output folder.
+    config_path : the YAML file, hashed into the manifest.
+    progress : show a progress bar.
+
+    Returns
+    -------
+    dict : the manifest written to ``out_dir/manifest.json`` (counts of epochs propagated, kept and
+        dropped per filter, poses per orbit, SPICE kernels, ``runtime_s``). Poses in the files:
+        camera centres (m) and ``R_moon_from_cam`` quaternions in ``MOON_FIXED``, ``et_s`` (TDB s).
     """
     started = time.perf_counter()
     out = Path(out_dir)

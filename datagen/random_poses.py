@@ -95,6 +95,20 @@ def sample_random_poses(config: RandomPoseConfig, n_poses: int, rng: np.random.G
 
     The off-nadir angles cycle through ``config.off_nadir_deg`` (so every angle is equally
     represented, as in CRESENT+); location, heading and Sun are drawn from ``rng``.
+
+    Parameters
+    ----------
+    config : altitude (km), off-nadir angles (deg), solar-angle range (deg) and region (deg).
+    n_poses : number of poses (>= 0).
+    rng : draws the sub-spacecraft points (uniform in area), headings and Sun azimuths.
+    first_image_id : ``image_id`` of the first pose (the others follow consecutively).
+
+    Returns
+    -------
+    pyarrow.Table : one row per pose: camera centre ``x_m, y_m, z_m`` and the quaternion
+        ``qw, qx, qy, qz`` of ``R_moon_from_cam`` in ``MOON_FIXED``, unit Sun direction
+        ``sun_x, sun_y, sun_z`` (``MOON_FIXED``), ``epoch_utc`` and ``et_s`` (nominal, one second
+        apart), ``solar_angle_deg``, ``off_nadir_deg``, ``altitude_m``.
     """
     if n_poses < 0:
         raise ValueError(f"n_poses must be >= 0, got {n_poses!r}")

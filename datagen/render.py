@@ -727,6 +727,21 @@ def render_poses(poses: Any, camera: Camera, catalogue_path: str | None, out_dir
     model already in memory) replaces the catalogue's terrain when rendering in this process
     (``workers=1``), and ``terrain_key`` then names it in the fingerprints (default: the catalogue
     and DEM hashes).
+
+    Parameters
+    ----------
+    poses : the poses (N): camera centres (N, 3) m and ``R_moon_from_cam`` (N, 3, 3) in
+        ``MOON_FIXED``, unit Sun directions (N, 3) in ``MOON_FIXED``.
+    camera : intrinsics (pixels).
+    catalogue_path : ``catalogue.parquet`` whose terrain (base DEM + crater relief) is drawn.
+    out_dir : output folder (images under ``images/``).
+    config : the render settings.
+    force, workers, use_ray, threads, dem, progress, terrain, executor, ray_address, terrain_key :
+        as above.
+
+    Returns
+    -------
+    RenderRunResult : images rendered, kept and redrawn (with why), failures, seconds per image.
     """
     from tqdm import tqdm
 

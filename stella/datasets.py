@@ -52,7 +52,19 @@ def simulate_dataset_detections(dataset: str | Path, out: str | Path, noise: Det
     """Write ``detections.parquet`` for every image of a dataset from its ground truth.
 
     Writes ``<out stem>.truth.parquet`` beside it, mapping each detection row to the crater it
-    came from (-1 for spurious), for evaluating identification. Returns the detection count.
+    came from (-1 for spurious), for evaluating identification, and ``<out stem>.manifest.json``.
+
+    Parameters
+    ----------
+    dataset : a dataset folder with ``gt_ellipses.parquet`` (ellipses px, rad), ``poses.parquet``
+        and ``camera.json``.
+    out : the ``detections.parquet`` to write (``image_id, x_px, y_px, a_px, b_px, theta_rad, score``).
+    noise : Gaussian noise on x, y, a, b (px) and the fractions of spurious and missed craters.
+    seed : seeds the ``numpy.random.Generator`` of the noise.
+
+    Returns
+    -------
+    int : the number of detections written.
     """
     folder = Dataset(dataset)
     image_ids = folder.poses.image_id
@@ -92,7 +104,21 @@ def simulate_dataset_detections(dataset: str | Path, out: str | Path, noise: Det
 
 def make_dataset_priors(dataset: str | Path, out: str | Path, sigma_pos_m: float, sigma_att_deg: float,
                         seed: int) -> int:
-    """Write ``priors.parquet``: each true pose perturbed uniformly within the bounds."""
+    """Write ``priors.parquet``: each true pose perturbed uniformly within the bounds (paper section 5.1).
+
+    Parameters
+    ----------
+    dataset : a dataset folder or ``poses.parquet`` with the true poses (m, ``MOON_FIXED``).
+    out : the ``priors.parquet`` to write (``image_id, x_m..qz, sigma_pos_m, sigma_att_deg``);
+        ``<out stem>.manifest.json`` goes beside it.
+    sigma_pos_m : half-width of the per-axis position box, m (``MOON_FIXED``).
+    sigma_att_deg : bound on each component of the attitude perturbation (rotation vector), deg.
+    seed : seeds the ``numpy.random.Generator`` of the perturbations.
+
+    Returns
+    -------
+    int : the number of priors written (one per pose).
+    """
     image_ids, positions, rotations = read_poses(dataset)
     rng = np.random.default_rng(seed)
     priors = [draw_prior(p, R, sigma_pos_m, sigma_att_deg, rng) for p, R in zip(positions, rotations)]

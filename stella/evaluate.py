@@ -233,6 +233,15 @@ def evaluate(run_dir: str | Path, detector: str, config: EvaluateConfig, dataset
     catalogue : the catalogue (default: the dataset's).
     workers, executor, ray_address : :func:`stella.io.runner.run_items` for rendering, detection
         and location.
+    device : ``cpu`` or ``cuda`` (detection).
+    progress : show progress bars.
+    echo : prints one line per stage (run or reused).
+
+    Returns
+    -------
+    EvaluationRun : the run folder, the metrics per method (position error m and surface error m
+        against the true poses in ``MOON_FIXED``, angular error deg, runtime s), the report files
+        and the stages that ran.
     """
     from stella.datasets import make_dataset_priors, simulate_dataset_detections
     from stella.locate import locate_files

@@ -103,7 +103,19 @@ def format_metrics(metrics: dict) -> str:
 
 
 def write_metrics(estimates_paths: list[str | Path], poses_path: str | Path, out_path: str | Path) -> dict:
-    """Score one or more estimates files (e.g. ``estimates.parquet`` and ``od.parquet``); write ``metrics.json``."""
+    """Score one or more estimates files (e.g. ``estimates.parquet`` and ``od.parquet``); write ``metrics.json``.
+
+    Parameters
+    ----------
+    estimates_paths : estimates tables (camera centres m and attitudes in ``MOON_FIXED``).
+    poses_path : ``poses.parquet`` (or the dataset folder) with the true poses.
+    out_path : the ``metrics.json`` to write (with its manifest inside).
+
+    Returns
+    -------
+    dict : per method: counts per status and mean/median/std/rms of ``position_error_m``,
+        ``angular_error_deg``, ``surface_error_m`` and ``runtime_s``.
+    """
     metrics: dict = {}
     for path in estimates_paths:
         for name, m in score_estimates(path, poses_path).items():

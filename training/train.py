@@ -94,6 +94,12 @@ def train_cda(dataset_dir: str | Path, out_dir: str | Path, config: TrainConfig,
     config : the resolved :class:`TrainConfig`.
     resume : continue from ``out_dir/last.pt`` (error if absent).
     device : ``cpu`` or ``cuda``.
+    progress : show progress bars.
+
+    Returns
+    -------
+    TrainResult : the run folder, epochs run, the best epoch and its validation metrics
+        (precision, recall, F1 at the best-F1 confidence threshold), wall time s.
     """
     started = time.perf_counter()
     commit = git_commit()  # the code this run trains with, recorded in every checkpoint

@@ -244,7 +244,23 @@ def run_od_files(estimates_path: str | Path, epochs_path: str | Path, out_path: 
     ORBIT_INERTIAL is frozen at the first epoch of the epochs file (the mission start). ``mu_m3_s2``
     defaults to the GM of the SPICE kernel set. Writes ``out_path`` (Parquet) and
     ``out_path.with_suffix('.json')`` (manifest: resolved config, inputs with hashes, SPICE
-    kernels, counts, and the orbit summary). Returns ``(result, table path, sidecar path)``.
+    kernels, counts, and the orbit summary).
+
+    Parameters
+    ----------
+    estimates_path : ``estimates.parquet`` of ``stella locate`` (camera centres m, ``MOON_FIXED``).
+    epochs_path : any table with ``image_id`` and ``et_s`` (TDB s past J2000), e.g. ``poses.parquet``.
+    out_path : the OD table to write (methods ``od`` and ``core-od-gated``, positions m in ``MOON_FIXED``).
+    method : which estimates method supplies the fixes.
+    config : the OD settings (default :class:`stella.od.api.ODConfig`).
+    meta_kernel : SPICE meta-kernel replacing the embedded default.
+    moon_frame : the ``MOON_FIXED`` frame of the fixes (``IAU_MOON`` or ``MOON_ME``).
+    mu_m3_s2 : lunar GM, m^3/s^2 (default: the kernel set's).
+
+    Returns
+    -------
+    (OrbitDetermination, Path, Path) : the fit (states in ``ORBIT_INERTIAL``, per-epoch sigmas m,
+        outliers and gate), the table path and the sidecar path.
     """
     from stella.config import to_mapping
     from stella.io import atomic_write_json, atomic_write_table, build_manifest
