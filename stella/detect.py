@@ -2,8 +2,9 @@
 
 Each image runs through the Mask R-CNN of a ``train cda`` checkpoint; each mask above the
 confidence threshold (the checkpoint's best-F1 threshold unless given) becomes an ellipse
-(:mod:`stella.ellipse_fit`: outer contour -> OpenCV ``fitEllipse``, or second moments for masks
-too small for a contour), written in the detections schema of CONVENTIONS.md with its score, so
+(:func:`training.inference.predicted_ellipse`: the 0.5 level of the mask probabilities on a 4x
+finer grid, placed as the network's training targets were, then :mod:`stella.ellipse_fit`'s
+outer contour -> OpenCV ``fitEllipse``, or second moments for masks too small for a contour), written in the detections schema of CONVENTIONS.md with its score, so
 ``stella locate`` reads it unchanged. Work goes in chunks of images, each saved as a part file
 keyed by the checkpoint, the threshold and the images, so an interrupted run resumes where it
 stopped. torch is imported only when the detector runs.
@@ -74,13 +75,11 @@ def images_of_dataset(dataset: Dataset, split: str | None = None) -> list[tuple[
 
 def prediction_to_ellipses(prediction) -> tuple[np.ndarray, np.ndarray]:
     """Ellipses (N, 5) and scores (N,) of one image's predicted masks (degenerate masks dropped)."""
-    from stella.ellipse_fit import ellipse_from_mask
-    from training.inference import local_mask
+    from training.inference import predicted_ellipse
 
     ellipses, scores = [], []
     for prob, box, score in zip(prediction.mask_probs, prediction.boxes, prediction.scores):
-        x0, y0, mask = local_mask(prob, box, prediction.image_size)
-        ellipse = ellipse_from_mask(mask, x0, y0)
+        ellipse = predicted_ellipse(prob, box, prediction.image_size)
         if ellipse is None or not np.isfinite(ellipse).all() or ellipse[3] < MIN_SEMI_MINOR_PX:
             continue
         ellipses.append(ellipse)
@@ -175,7 +174,10 @@ def detect_images(checkpoint: str | Path, items: Sequence[tuple[int, Path]], out
     if not 0.0 <= threshold <= 1.0:
         raise InputError(f"--threshold, value {threshold!r}: must lie in [0, 1]")
     checkpoint_sha = sha256_file(checkpoint)
-    key = {"checkpoint": checkpoint_sha, "threshold": threshold, "images": _images_key(items), "device": device}
+    from training.inference import ELLIPSE_FIT
+
+    key = {"checkpoint": checkpoint_sha, "threshold": threshold, "images": _images_key(items), "device": device,
+           "ellipse_fit": ELLIPSE_FIT}
     chunk_dir = out.with_name(f".{out.name}.parts")
     tasks = [(int(image_id), str(path), float(threshold)) for image_id, path in items]
     results = run_items(tasks, _detect_task, init=_init_detector, init_args=(str(checkpoint), device, threads),
@@ -187,7 +189,7 @@ def detect_images(checkpoint: str | Path, items: Sequence[tuple[int, Path]], out
     per_image = float(np.mean(seconds)) if seconds else float("nan")
     manifest = build_manifest(
         "stella detect", config={"threshold": threshold, "device": device, "threads": threads,
-                                 "min_semi_minor_px": MIN_SEMI_MINOR_PX},
+                                 "min_semi_minor_px": MIN_SEMI_MINOR_PX, "ellipse_fit": ELLIPSE_FIT},
         inputs={"checkpoint": checkpoint},
         counts={"images": len(items), "detections": table.num_rows},
         source=source, executor=executor, workers=workers, checkpoint_epoch=ckpt.get("epoch"),

@@ -59,11 +59,13 @@ def ellipse_from_contour(mask: np.ndarray) -> np.ndarray | None:
     return np.array([cx, cy, a, b, theta % math.pi])
 
 
-def ellipse_from_mask(mask: np.ndarray, x0: int = 0, y0: int = 0) -> np.ndarray | None:
+def ellipse_from_mask(mask: np.ndarray, x0: int = 0, y0: int = 0, supersample: int = 1) -> np.ndarray | None:
     """The crater ellipse of a binary mask whose top-left pixel is image pixel (x0, y0).
 
     Returns ``[x_px, y_px, a_px, b_px, theta_rad]`` in image pixels, or None for an empty mask.
-    The contour fit is used when the mask is large enough, the moment fit otherwise.
+    The contour fit is used when the mask is large enough, the moment fit otherwise. A mask
+    with ``supersample`` samples per image pixel and axis (sample ``k`` at image coordinate
+    ``x0 - 0.5 + (k + 0.5) / supersample``) is fitted on its own grid and scaled back.
     """
     mask = np.asarray(mask)
     if mask.ndim != 2:
@@ -78,6 +80,10 @@ def ellipse_from_mask(mask: np.ndarray, x0: int = 0, y0: int = 0) -> np.ndarray 
         if contour is not None:
             ellipse = contour - np.array([1.0, 1.0, 0.0, 0.0, 0.0])
     ellipse = ellipse.copy()
+    if supersample != 1:
+        ss = float(supersample)
+        ellipse[:2] = (ellipse[:2] + 0.5) / ss - 0.5
+        ellipse[2:4] /= ss
     ellipse[0] += x0
     ellipse[1] += y0
     return ellipse

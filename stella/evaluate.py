@@ -290,13 +290,14 @@ def evaluate(run_dir: str | Path, detector: str, config: EvaluateConfig, dataset
             ran.append("detect")
     else:
         from stella.detect import detect_images, images_of_dataset
+        from training.inference import ELLIPSE_FIT
 
         items = images_of_dataset(dataset)
         if not items:
             raise InputError(f"{dataset.images_dir}: the dataset has no images")
         annotations = dataset.require("annotations.json")
         key = stage_key({"detector": "checkpoint", "threshold": config.detector_threshold, "device": device,
-                         "images": [str(p) for _, p in items]},
+                         "ellipse_fit": ELLIPSE_FIT, "images": [str(p) for _, p in items]},
                         {"checkpoint": checkpoint, "annotations": annotations, "poses": poses_path})
 
         def work() -> None:

@@ -20,7 +20,7 @@ from stella.errors import InputError
 from stella.io import atomic_write_json, build_manifest
 from stella.io.dataset import Dataset
 from training.engine import SweepAccumulator, match_image
-from training.inference import local_mask, predict
+from training.inference import predict, predicted_ellipse
 
 #: The paper's Table 3 (STELLA paper, section 5.2).
 PAPER_TABLE3 = {
@@ -65,7 +65,6 @@ def _init_evaluator(checkpoint: str, dataset_dir: str, device: str, threads: int
 
 def _evaluate_image(image_id: int) -> dict:
     """Runner ``task``: predictions of one image matched to its ground truth (all scores >= 0.05)."""
-    from stella.ellipse_fit import ellipse_from_mask
     from training.data import ground_truth_rles, load_image
 
     dataset = _WORKER["dataset"]
@@ -84,8 +83,7 @@ def _evaluate_image(image_id: int) -> dict:
     # Ellipses of the matched predictions (fitted once; the threshold is applied later).
     fits = np.full((prediction.scores.size, 5), np.nan)
     for d in np.flatnonzero(matched >= 0):
-        x0, y0, mask = local_mask(prediction.mask_probs[d], prediction.boxes[d], prediction.image_size)
-        fit = ellipse_from_mask(mask, x0, y0)
+        fit = predicted_ellipse(prediction.mask_probs[d], prediction.boxes[d], prediction.image_size)
         if fit is not None:
             fits[d] = fit
     return {"image_id": int(image_id), "scores": prediction.scores, "matched": matched, "gt": gt_ell,

@@ -2,7 +2,7 @@
 
 torchvision's ``MaskRCNN.forward`` pastes every 28 x 28 mask into a full-size float image: 600
 detections on a 1024 x 1024 image allocate 2.5 GB and take longer than the network. Craters are
-small, so each mask is resized into its own box only (:func:`local_masks`), which is all the
+small, so each mask is resized into its own box only (:func:`local_mask`), which is all the
 ellipse fit and the mask-IoU evaluation need.
 """
 
@@ -65,12 +65,31 @@ def predict(model: MaskRCNN, images: list[np.ndarray], device: torch.device | st
     return out
 
 
-def local_mask(prob: np.ndarray, box: np.ndarray, image_size: tuple[int, int],
-               threshold: float = 0.5) -> tuple[int, int, np.ndarray]:
-    """One 28 x 28 mask resized into its box: ``(x0, y0, binary (h, w) uint8)`` in image pixels.
+#: Mask samples per pixel and axis for the ellipse fit: the 0.5 level of the mask probabilities is
+#: traced on a 4x finer grid than the image's, so its outline is not rounded to whole pixels.
+ELLIPSE_SUPERSAMPLE = 4
+#: Names the mask -> ellipse geometry in resume keys and manifests: a change here is a new fit,
+#: so detections saved by an older one are redone, not reused.
+ELLIPSE_FIT = f"target-aligned 0.5 level, {ELLIPSE_SUPERSAMPLE}x"
 
-    The same geometry as torchvision's paste (the box is the mask's extent, pixel centres at
-    +0.5 inside it), restricted to the box and clipped to the image.
+
+def local_mask(prob: np.ndarray, box: np.ndarray, image_size: tuple[int, int],
+               threshold: float = 0.5, supersample: int = 1) -> tuple[int, int, np.ndarray]:
+    """One 28 x 28 mask resampled into its box: ``(x0, y0, binary uint8 mask)``, clipped to the image.
+
+    ``x0, y0`` is the first image pixel of the box; the mask holds ``supersample`` samples per
+    pixel and axis, sample ``k`` of row or column at image coordinate ``x0 - 0.5 + (k + 0.5) /
+    supersample`` (pixel centres at integers, CONVENTIONS.md), so ``supersample = 1`` is one
+    sample per image pixel.
+
+    The geometry is that of the mask targets the network learnt. Boxes are in pixel-edge units
+    (a crater over columns 3..5 has the box [3, 6]: :func:`training.transforms.boxes_from_masks`),
+    and torchvision cuts each target out of the ground-truth mask with ``roi_align(aligned=False)``,
+    which reads pixel ``i`` at coordinate ``i``. So the target over a box of width ``w`` shows the
+    crater over its first ``w - 0.5`` px only, from its left (top) edge: the crater's last half
+    pixel falls outside. Mapping the mask's ``[0, w - 0.5]`` back onto the crater's full
+    ``[x0_box - 0.5, x1_box - 0.5]`` undoes that; without it every ellipse comes out about a
+    quarter of a pixel up and left of the crater and a quarter of a pixel small.
     """
     height, width = image_size
     x0, y0 = int(np.floor(box[0])), int(np.floor(box[1]))
@@ -78,14 +97,34 @@ def local_mask(prob: np.ndarray, box: np.ndarray, image_size: tuple[int, int],
     x0, y0 = max(x0, 0), max(y0, 0)
     x1, y1 = min(max(x1, x0 + 1), width), min(max(y1, y0 + 1), height)
     bw, bh = max(box[2] - box[0], 1e-3), max(box[3] - box[1], 1e-3)
-    # Pixel (u, v) of the image (centre u + 0.5 in edge units) samples the mask at
-    # ((u + 0.5 - box_x0) / bw * 28 - 0.5).
-    us = (np.arange(x0, x1) + 0.5 - box[0]) / bw * prob.shape[1] - 0.5
-    vs = (np.arange(y0, y1) + 0.5 - box[1]) / bh * prob.shape[0] - 0.5
-    map_x, map_y = np.meshgrid(us.astype(np.float32), vs.astype(np.float32))
+    ss = int(supersample)
+    if ss < 1:
+        raise ValueError(f"supersample must be >= 1, got {supersample!r}")
+    # Sample centres in image coordinates, then their place in the target: image coordinate u
+    # (pixel centre) lies (u + 0.5 - box_x0) * (bw - 0.5) / bw into the target's [0, bw - 0.5],
+    # whose mask cell j is centred at (j + 0.5) * bw / 28 (roi_align).
+    us = x0 - 0.5 + (np.arange((x1 - x0) * ss) + 0.5) / ss
+    vs = y0 - 0.5 + (np.arange((y1 - y0) * ss) + 0.5) / ss
+    shrink_x, shrink_y = max(bw - 0.5, 1e-3) / bw, max(bh - 0.5, 1e-3) / bh
+    cols = (us + 0.5 - box[0]) * shrink_x / bw * prob.shape[1] - 0.5
+    rows = (vs + 0.5 - box[1]) * shrink_y / bh * prob.shape[0] - 0.5
+    map_x, map_y = np.meshgrid(cols.astype(np.float32), rows.astype(np.float32))
     sampled = cv2.remap(prob.astype(np.float32), map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                         borderValue=0.0)
     return x0, y0, (sampled >= threshold).astype(np.uint8)
+
+
+def predicted_ellipse(prob: np.ndarray, box: np.ndarray, image_size: tuple[int, int],
+                      supersample: int = ELLIPSE_SUPERSAMPLE) -> np.ndarray | None:
+    """The crater ellipse ``[x_px, y_px, a_px, b_px, theta_rad]`` of one predicted mask, or None.
+
+    The 0.5 level of the mask probabilities on a ``supersample``-times finer grid
+    (:func:`local_mask`), fitted by :func:`stella.ellipse_fit.ellipse_from_mask`.
+    """
+    from stella.ellipse_fit import ellipse_from_mask
+
+    x0, y0, mask = local_mask(prob, box, image_size, supersample=supersample)
+    return ellipse_from_mask(mask, x0, y0, supersample=supersample)
 
 
 def prediction_rles(prediction: Prediction) -> list[dict]:
