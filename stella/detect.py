@@ -1,13 +1,15 @@
 """``stella detect``: the crater detector (CDA) on images -> ``detections.parquet``.
 
 Each image runs through the Mask R-CNN of a ``train cda`` checkpoint; each mask above the
-confidence threshold (the checkpoint's best-F1 threshold unless given) becomes an ellipse
-(:func:`training.inference.predicted_ellipse`: the 0.5 level of the mask probabilities on a 4x
-finer grid, placed as the network's training targets were, then :mod:`stella.ellipse_fit`'s
-outer contour -> OpenCV ``fitEllipse``, or second moments for masks too small for a contour), written in the detections schema of CONVENTIONS.md with its score, so
-``stella locate`` reads it unchanged. Work goes in chunks of images, each saved as a part file
-keyed by the checkpoint, the threshold and the images, so an interrupted run resumes where it
-stopped. torch is imported only when the detector runs.
+confidence threshold (the checkpoint's best-F1 threshold unless given) becomes an ellipse:
+:func:`training.inference.predicted_ellipse` traces the 0.5 level of the mask probabilities on
+a 4x finer grid, placed as the network's training targets were cut, and :mod:`stella.ellipse_fit`
+fits it (outer contour -> OpenCV ``fitEllipse``, or second moments for masks too small for a
+contour); the checkpoint's ellipse calibration (``train calibrate``), if any, is subtracted. The
+ellipses are written in the detections schema of CONVENTIONS.md with their scores, so ``stella
+locate`` reads them unchanged. Work goes in chunks of images, each saved as a part file keyed by
+the checkpoint, the threshold and the images, so an interrupted run resumes where it stopped.
+torch is imported only when the detector runs.
 """
 
 from __future__ import annotations
@@ -73,13 +75,20 @@ def images_of_dataset(dataset: Dataset, split: str | None = None) -> list[tuple[
     return items
 
 
-def prediction_to_ellipses(prediction) -> tuple[np.ndarray, np.ndarray]:
-    """Ellipses (N, 5) and scores (N,) of one image's predicted masks (degenerate masks dropped)."""
+def prediction_to_ellipses(prediction, bias: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Ellipses (N, 5) and scores (N,) of one image's predicted masks (degenerate masks dropped).
+
+    ``bias``: the checkpoint's ellipse calibration ``[x, y, a, b]`` px, subtracted from each fit
+    (:func:`training.checkpoint.apply_ellipse_bias`).
+    """
+    from training.checkpoint import apply_ellipse_bias
     from training.inference import predicted_ellipse
 
     ellipses, scores = [], []
     for prob, box, score in zip(prediction.mask_probs, prediction.boxes, prediction.scores):
         ellipse = predicted_ellipse(prob, box, prediction.image_size)
+        if ellipse is not None and bias is not None:
+            ellipse = apply_ellipse_bias(ellipse[None], bias)[0]
         if ellipse is None or not np.isfinite(ellipse).all() or ellipse[3] < MIN_SEMI_MINOR_PX:
             continue
         ellipses.append(ellipse)
@@ -103,11 +112,12 @@ def _init_detector(checkpoint: str, device: str, threads: int | None) -> None:
     """Runner ``init``: load the detector once per worker."""
     import torch
 
-    from training.checkpoint import load_detector
+    from training.checkpoint import ellipse_bias, load_detector
 
     if threads is not None:
         torch.set_num_threads(int(threads))
-    _WORKER["model"], _ = load_detector(checkpoint, device=device)
+    _WORKER["model"], ckpt = load_detector(checkpoint, device=device)
+    _WORKER["bias"] = ellipse_bias(ckpt)
     _WORKER["device"] = device
 
 
@@ -121,7 +131,7 @@ def _detect_task(item: tuple[int, str, float]) -> tuple[int, np.ndarray, np.ndar
     started = time.perf_counter()
     prediction = predict(_WORKER["model"], [image], device=_WORKER["device"])[0].above(threshold)
     seconds = time.perf_counter() - started
-    ellipses, scores = prediction_to_ellipses(prediction)
+    ellipses, scores = prediction_to_ellipses(prediction, _WORKER.get("bias"))
     return int(image_id), ellipses, scores, seconds
 
 
@@ -193,6 +203,7 @@ def detect_images(checkpoint: str | Path, items: Sequence[tuple[int, Path]], out
         inputs={"checkpoint": checkpoint},
         counts={"images": len(items), "detections": table.num_rows},
         source=source, executor=executor, workers=workers, checkpoint_epoch=ckpt.get("epoch"),
+        ellipse_calibration=ckpt.get("ellipse_bias"),
         checkpoint_metrics=(ckpt.get("metrics") or {}).get("val"),
         images={str(image_id): str(path) for image_id, path in items},
         seconds_per_image=per_image, runtime_s=time.perf_counter() - started)

@@ -14,6 +14,7 @@ import pickle
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from stella.config import from_mapping, to_mapping
@@ -23,6 +24,8 @@ from training.config import ModelConfig, TrainConfig
 from training.model import build_model
 
 CHECKPOINT_FORMAT = "stella-cda-1"
+#: The ellipse parameters a calibration corrects, in the order of the detections schema.
+ELLIPSE_BIAS_FIELDS = ("x_px", "y_px", "a_px", "b_px")
 
 
 def save_checkpoint(path: str | Path, checkpoint: dict[str, Any]) -> Path:
@@ -87,6 +90,33 @@ def export_checkpoint(source: str | Path, destination: str | Path, half: bool = 
     return save_checkpoint(destination, slim)
 
 
+def ellipse_bias(checkpoint: dict[str, Any]) -> np.ndarray:
+    """The checkpoint's ellipse calibration ``[x, y, a, b]`` px (zeros when it has none).
+
+    ``train calibrate`` measures it: the median error (fitted minus true) of the detector's
+    true-positive ellipses on a calibration split. :func:`apply_ellipse_bias` subtracts it.
+    """
+    bias = checkpoint.get("ellipse_bias") or {}
+    return np.array([float(bias.get(k, 0.0)) for k in ELLIPSE_BIAS_FIELDS])
+
+
+def apply_ellipse_bias(ellipses: np.ndarray, bias: np.ndarray) -> np.ndarray:
+    """Ellipses (N, 5) ``[x, y, a, b, theta]`` with a calibration ``[x, y, a, b]`` subtracted.
+
+    Axes stay positive and ordered: where the correction leaves ``b > a`` the two swap and the
+    angle turns by pi/2.
+    """
+    out = np.array(ellipses, dtype=float, copy=True).reshape(-1, 5)
+    if not np.any(bias):
+        return out
+    out[:, :4] -= np.asarray(bias, dtype=float)
+    out[:, 2:4] = np.maximum(out[:, 2:4], 1e-3)
+    swap = out[:, 3] > out[:, 2]
+    out[swap, 2], out[swap, 3] = out[swap, 3].copy(), out[swap, 2].copy()
+    out[swap, 4] = (out[swap, 4] + np.pi / 2) % np.pi
+    return out
+
+
 def load_detector(path: str | Path, device: str | torch.device = "cpu") -> tuple[torch.nn.Module, dict[str, Any]]:
     """The detector of a checkpoint, in eval mode on ``device`` (float32), and the checkpoint."""
     checkpoint = load_checkpoint(path)
@@ -142,6 +172,7 @@ def model_card(checkpoint_path: str | Path, run_dir: str | Path | None = None, t
              f"{sum(h.get('val_s_per_image', 0) * (val.get('images') or 0) for h in history) / 60:.1f} min of "
              "validation |",
              f"| confidence threshold | {checkpoint['threshold']:.2f} (best validation F1) |",
+             f"| ellipse calibration | {_calibration_text(checkpoint)} |",
              f"| commit | `{checkpoint.get('commit')}` |", "",
              "## Validation per epoch", "", "| epoch | loss | precision | recall | F1 | threshold |",
              "|---|---|---|---|---|---|"]
@@ -158,3 +189,12 @@ def model_card(checkpoint_path: str | Path, run_dir: str | Path | None = None, t
     if notes:
         lines += ["", notes]
     return "\n".join(lines) + "\n"
+
+
+def _calibration_text(checkpoint: dict[str, Any]) -> str:
+    bias = checkpoint.get("ellipse_bias")
+    if not bias:
+        return "none"
+    values = ", ".join(f"{k[0]} {bias[k]:+.3f}" for k in ELLIPSE_BIAS_FIELDS)
+    return (f"{values} px subtracted (median error of {bias.get('true_positives')} true positives on "
+            f"`{bias.get('dataset')}`, split {bias.get('split')}, at threshold {bias.get('threshold', float('nan')):.2f})")

@@ -1,4 +1,5 @@
-"""``train``: crater detector training (``train cda``), evaluation (``train evaluate``) and export."""
+"""``train``: crater detector training (``train cda``), evaluation (``train evaluate``), calibration
+(``train calibrate``) and export."""
 
 from __future__ import annotations
 
@@ -72,6 +73,30 @@ def evaluate_command(
                                  device=device, progress=progress, workers=workers)
     typer.echo(format_table3(report))
     typer.echo(f"wrote {out}")
+
+
+@app.command("calibrate")
+def calibrate_command(
+    checkpoint: Path = typer.Option(..., "--checkpoint", help="A train cda checkpoint (.pt)."),
+    dataset: Path = typer.Option(..., "--dataset", "-d", help="Calibration images: a dataset folder with "
+                                                              "annotations.json the detector was not trained on."),
+    out: Path = typer.Option(..., "--out", "-o", help="The calibrated checkpoint (may be --checkpoint itself)."),
+    split: str = typer.Option("val", "--split", help="train, val, test or all."),
+    limit: Optional[int] = typer.Option(None, "--limit", help="At most this many images of the split."),
+    device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
+    workers: int = typer.Option(1, "--workers", help="Worker processes (each one torch thread)."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+) -> None:
+    """Measure the detector's ellipse bias (median fitted minus true x, y, a, b) and store it in the checkpoint."""
+    from stella.io import check_writable
+    from training.evaluation import calibrate_checkpoint
+
+    check_writable(out, "--out", "file")
+    bias = calibrate_checkpoint(checkpoint, dataset, out, split=split, limit=limit, device=device,
+                                progress=progress, workers=workers)
+    typer.echo(f"ellipse bias over {bias['true_positives']} true positives of {bias['images']} images: "
+               + ", ".join(f"{k} {bias[k]:+.3f}" for k in ("x_px", "y_px", "a_px", "b_px"))
+               + f" px; stella detect subtracts it -> {out}")
 
 
 @app.command("export")

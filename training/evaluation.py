@@ -11,6 +11,7 @@ ellipses, not masks. A precision-recall plot is written beside the JSON.
 from __future__ import annotations
 
 import math
+import tempfile
 import time
 from pathlib import Path
 
@@ -19,6 +20,7 @@ import numpy as np
 from stella.errors import InputError
 from stella.io import atomic_write_json, build_manifest
 from stella.io.dataset import Dataset
+from training.checkpoint import ELLIPSE_BIAS_FIELDS
 from training.engine import SweepAccumulator, match_image
 from training.inference import predict, predicted_ellipse
 
@@ -107,13 +109,14 @@ def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: 
     workers, executor, ray_address : :func:`stella.io.runner.run_items` (one torch thread each).
     """
     from stella.io.runner import run_items
-    from training.checkpoint import load_checkpoint
+    from training.checkpoint import apply_ellipse_bias, ellipse_bias, load_checkpoint
     from training.train import pick_validation_ids
 
     started = time.perf_counter()
     dataset = Dataset(dataset_dir)
     dataset.require("annotations.json")
     ckpt = load_checkpoint(checkpoint)
+    bias = ellipse_bias(ckpt)
     ids = pick_validation_ids(dataset, split, limit)
     poses = dataset.poses
     solar = {}
@@ -141,7 +144,7 @@ def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: 
     n_pred = n_tp = n_gt = 0
     solar_rows = {k: [0, 0, 0, 0] for k in range(len(SOLAR_BINS_DEG) - 1)}  # images, pred, tp, gt
     size_rows = {k: [0, 0] for k in range(len(SIZE_BINS_PX) - 1)}  # gt, found
-    errors = []
+    errors, raw_signed = [], []
     for rec in records:
         keep = rec["scores"] >= t
         tp_mask = keep & (rec["matched"] >= 0)
@@ -164,10 +167,13 @@ def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: 
                 size_rows[k][0] += 1
                 size_rows[k][1] += int(found[gi])
         for d in np.flatnonzero(tp_mask):
-            fit, gt = rec["fits"][d], rec["gt"][rec["matched"][d]]
-            if np.isfinite(fit).all() and np.isfinite(gt).all():
+            raw, gt = rec["fits"][d], rec["gt"][rec["matched"][d]]
+            if np.isfinite(raw).all() and np.isfinite(gt).all():
+                raw_signed.append(raw[:4] - gt[:4])
+                fit = apply_ellipse_bias(raw[None], bias)[0]  # as stella detect writes it
                 errors.append([math.hypot(fit[0] - gt[0], fit[1] - gt[1]), fit[2] - gt[2], fit[3] - gt[3],
-                               _angle_error(fit[4], gt[4]) if gt[2] / gt[3] > 1.2 else np.nan, gt[2]])
+                               _angle_error(fit[4], gt[4]) if gt[2] / gt[3] > 1.2 else np.nan, gt[2],
+                               fit[0] - gt[0], fit[1] - gt[1]])
     precision, recall, f1 = _prf(n_tp, n_pred, n_gt)
     n = len(records)
     report["table3"] = {"precision": precision, "recall": recall, "f1": f1,
@@ -183,7 +189,12 @@ def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: 
                                              "true_positives_per_image": tp / images})
     report["recall_by_size"] = [{"a_px": [SIZE_BINS_PX[k], SIZE_BINS_PX[k + 1]], "ground_truth": g,
                                  "recall": f / g if g else None} for k, (g, f) in size_rows.items()]
-    err = np.array(errors).reshape(-1, 5)
+    err = np.array(errors).reshape(-1, 7)
+    raw = np.array(raw_signed).reshape(-1, 4)
+    if raw.shape[0]:
+        # What `train calibrate` stores: the median error of the uncorrected fits.
+        report["ellipse_bias_raw_px"] = {**{k: float(v) for k, v in zip(ELLIPSE_BIAS_FIELDS, np.median(raw, axis=0))},
+                                         "true_positives": int(raw.shape[0])}
     if err.shape[0]:
         def stats(values: np.ndarray) -> dict:
             values = values[np.isfinite(values)]
@@ -193,6 +204,8 @@ def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: 
                     "mean": float(np.mean(values))}
         report["ellipse_quality"] = {
             "true_positives": int(err.shape[0]),
+            "calibration_px": {k: float(v) for k, v in zip(ELLIPSE_BIAS_FIELDS, bias)},
+            "x_error_px": stats(err[:, 5]), "y_error_px": stats(err[:, 6]),
             "centre_error_px": stats(err[:, 0]), "a_error_px": stats(err[:, 1]), "b_error_px": stats(err[:, 2]),
             "abs_a_error_px": stats(np.abs(err[:, 1])), "abs_b_error_px": stats(np.abs(err[:, 2])),
             "angle_error_deg (a/b > 1.2)": stats(np.degrees(err[:, 3])),
@@ -206,6 +219,52 @@ def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: 
         atomic_write_json(out, report)
         plot_precision_recall(report, out.with_suffix(".pr.png"))
     return report
+
+
+def calibrate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, out: str | Path, split: str = "val",
+                         limit: int | None = None, device: str = "cpu", progress: bool = True, workers: int = 1,
+                         executor: str = "process", ray_address: str | None = None,
+                         min_true_positives: int = 50) -> dict:
+    """Measure a detector's ellipse bias on a calibration split and write the checkpoint with it.
+
+    The bias is the median error (fitted minus true, px) of the x, y, a and b of the true
+    positives at the checkpoint's threshold, the fits taken without any earlier calibration;
+    ``stella detect`` subtracts it from every ellipse. Small systematic errors matter: a
+    quarter of a pixel on every crater moves a pose by about 25 m at 100 km, and no orbit fit
+    averages it away. Use a split the detector was not trained on (the validation split, or a
+    separate calibration dataset).
+
+    Parameters
+    ----------
+    checkpoint : a ``train cda`` checkpoint; ``out`` gets a copy of it with ``ellipse_bias`` set.
+    dataset_dir, split, limit : the calibration images (a dataset folder with annotations.json).
+    device, workers, executor, ray_address : as :func:`evaluate_checkpoint`.
+    min_true_positives : fewer true positives than this is an error (a median of a handful of
+        craters is no calibration).
+
+    Returns
+    -------
+    dict : the ``ellipse_bias`` stored: ``x_px, y_px, a_px, b_px``, ``true_positives``,
+        ``images``, ``dataset``, ``split`` and ``threshold``.
+    """
+    from training.checkpoint import load_checkpoint, save_checkpoint
+
+    ckpt = load_checkpoint(checkpoint)
+    threshold = float(ckpt.get("threshold", 0.5))
+    uncalibrated = {k: v for k, v in ckpt.items() if k != "ellipse_bias"}
+    with tempfile.TemporaryDirectory() as tmp:  # evaluate the uncorrected fits
+        plain = save_checkpoint(Path(tmp) / "uncalibrated.pt", uncalibrated)
+        report = evaluate_checkpoint(plain, dataset_dir, split=split, threshold=threshold, limit=limit,
+                                     device=device, progress=progress, workers=workers, executor=executor,
+                                     ray_address=ray_address)
+    raw = report.get("ellipse_bias_raw_px")
+    if not raw or raw["true_positives"] < min_true_positives:
+        found = raw["true_positives"] if raw else 0
+        raise InputError(f"{dataset_dir}: split '{split}' gives {found} true positives at threshold {threshold:.2f}; "
+                         f"a calibration needs at least {min_true_positives}")
+    bias = {**raw, "images": report["images"], "dataset": str(dataset_dir), "split": split, "threshold": threshold}
+    save_checkpoint(out, {**uncalibrated, "ellipse_bias": bias})
+    return bias
 
 
 def plot_precision_recall(report: dict, path: str | Path) -> Path:

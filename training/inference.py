@@ -70,7 +70,7 @@ def predict(model: MaskRCNN, images: list[np.ndarray], device: torch.device | st
 ELLIPSE_SUPERSAMPLE = 4
 #: Names the mask -> ellipse geometry in resume keys and manifests: a change here is a new fit,
 #: so detections saved by an older one are redone, not reused.
-ELLIPSE_FIT = f"target-aligned 0.5 level, {ELLIPSE_SUPERSAMPLE}x"
+ELLIPSE_FIT = f"roi_align-inverse 0.5 level, {ELLIPSE_SUPERSAMPLE}x"
 
 
 def local_mask(prob: np.ndarray, box: np.ndarray, image_size: tuple[int, int],
@@ -82,14 +82,13 @@ def local_mask(prob: np.ndarray, box: np.ndarray, image_size: tuple[int, int],
     supersample`` (pixel centres at integers, CONVENTIONS.md), so ``supersample = 1`` is one
     sample per image pixel.
 
-    The geometry is that of the mask targets the network learnt. Boxes are in pixel-edge units
-    (a crater over columns 3..5 has the box [3, 6]: :func:`training.transforms.boxes_from_masks`),
-    and torchvision cuts each target out of the ground-truth mask with ``roi_align(aligned=False)``,
-    which reads pixel ``i`` at coordinate ``i``. So the target over a box of width ``w`` shows the
-    crater over its first ``w - 0.5`` px only, from its left (top) edge: the crater's last half
-    pixel falls outside. Mapping the mask's ``[0, w - 0.5]`` back onto the crater's full
-    ``[x0_box - 0.5, x1_box - 0.5]`` undoes that; without it every ellipse comes out about a
-    quarter of a pixel up and left of the crater and a quarter of a pixel small.
+    The geometry is that of the mask targets the network learnt: torchvision cuts each target out
+    of the ground-truth mask with ``roi_align(aligned=False)``, which reads mask pixel ``i`` at
+    coordinate ``i``, so target cell ``j`` of a box ``[bx0, bx1]`` is the mask at image
+    coordinate ``bx0 + (j + 0.5) (bx1 - bx0) / 28``, pixel centres at integers. Sampling the
+    prediction at the inverse of that puts it back where its target came from. (Reading the box
+    as pixel edges instead, as torchvision's paste does, moves every ellipse half a pixel up and
+    left.)
     """
     height, width = image_size
     x0, y0 = int(np.floor(box[0])), int(np.floor(box[1]))
@@ -100,14 +99,10 @@ def local_mask(prob: np.ndarray, box: np.ndarray, image_size: tuple[int, int],
     ss = int(supersample)
     if ss < 1:
         raise ValueError(f"supersample must be >= 1, got {supersample!r}")
-    # Sample centres in image coordinates, then their place in the target: image coordinate u
-    # (pixel centre) lies (u + 0.5 - box_x0) * (bw - 0.5) / bw into the target's [0, bw - 0.5],
-    # whose mask cell j is centred at (j + 0.5) * bw / 28 (roi_align).
-    us = x0 - 0.5 + (np.arange((x1 - x0) * ss) + 0.5) / ss
+    us = x0 - 0.5 + (np.arange((x1 - x0) * ss) + 0.5) / ss  # sample centres, image coordinates
     vs = y0 - 0.5 + (np.arange((y1 - y0) * ss) + 0.5) / ss
-    shrink_x, shrink_y = max(bw - 0.5, 1e-3) / bw, max(bh - 0.5, 1e-3) / bh
-    cols = (us + 0.5 - box[0]) * shrink_x / bw * prob.shape[1] - 0.5
-    rows = (vs + 0.5 - box[1]) * shrink_y / bh * prob.shape[0] - 0.5
+    cols = (us - box[0]) / bw * prob.shape[1] - 0.5
+    rows = (vs - box[1]) / bh * prob.shape[0] - 0.5
     map_x, map_y = np.meshgrid(cols.astype(np.float32), rows.astype(np.float32))
     sampled = cv2.remap(prob.astype(np.float32), map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                         borderValue=0.0)

@@ -114,7 +114,11 @@ def test_stella_detect_on_a_dataset_writes_the_detections_schema(detections, smo
     assert np.all(columns["a_px"] >= columns["b_px"]) and np.all(columns["b_px"] >= 1.0)
     assert np.all((columns["theta_rad"] >= 0) & (columns["theta_rad"] < np.pi))
     assert np.all((columns["score"] >= 0.05) & (columns["score"] <= 1.0))
-    assert np.all((columns["x_px"] > -1) & (columns["x_px"] < 256) & (columns["y_px"] > -1) & (columns["y_px"] < 256))
+    # Each mask lies in the image, so its ellipse's centre is within a semi-major axis of it (a
+    # crater cut by the image edge can have its centre outside).
+    a = columns["a_px"]
+    assert np.all((columns["x_px"] > -1 - a) & (columns["x_px"] < 256 + a) & (columns["y_px"] > -1 - a)
+                  & (columns["y_px"] < 256 + a))
     manifest = json.loads((root / "dataset.manifest.json").read_text())
     assert manifest["config"]["threshold"] == 0.05 and manifest["counts"]["detections"] == table.num_rows
     assert manifest["images"] == {str(i): str(smoke_dataset / "images" / f"{i:06d}.png") for i in (1, 4, 7)}
