@@ -35,6 +35,7 @@ def render_command(
     ray_address: Optional[str] = typer.Option(None, "--ray-address", help="Ray cluster to join "
                                               "(default $RAY_ADDRESS, else a local Ray)."),
     limit: Optional[int] = typer.Option(None, "--limit", min=0, help="Render only the first N poses."),
+    device: str = typer.Option("cpu", "--device", help="Where the rays are marched: cpu, cuda or cuda:N."),
 ) -> None:
     """Render every pose (resumable: an existing image is kept only if it was drawn from the same inputs)."""
     from datagen.render import RenderConfig, render_images
@@ -43,7 +44,7 @@ def render_command(
     render_config = load_config(RenderConfig, config, overrides)
     result = render_images(poses, out, render_config, camera_path=camera, catalogue_path=catalogue, dem=dem,
                            limit=limit, force=force, workers=workers, executor="ray" if ray else executor,
-                           ray_address=ray_address)
+                           ray_address=ray_address, device=device)
     rate = f" ({result.seconds_per_image:.2f} s/image)" if result.rendered else ""
     redrawn = f" ({len(result.redrawn)} existing ones redrawn: {_first_reason(result.redrawn)})" if result.redrawn else ""
     typer.echo(f"rendered {result.rendered} images{rate}{redrawn}, "
@@ -90,6 +91,7 @@ def dataset_command(
     executor: str = typer.Option("process", "--executor", help="process (a local process pool) or ray."),
     ray_address: Optional[str] = typer.Option(None, "--ray-address", help="Ray cluster to join "
                                               "(default $RAY_ADDRESS, else a local Ray)."),
+    device: str = typer.Option("cpu", "--device", help="Where the renderer marches its rays: cpu, cuda or cuda:N."),
 ) -> None:
     """Poses, catalogue, images, ground truth and split.json: the dataset folder of CONVENTIONS.md."""
     import dataclasses
@@ -101,7 +103,7 @@ def dataset_command(
         dataset_config = dataclasses.replace(dataset_config, limit=limit)
     started = time.perf_counter()
     manifest = build_dataset(dataset_config, out, workers=workers, force=force, config_path=config,
-                             executor="ray" if ray else executor, ray_address=ray_address)
+                             executor="ray" if ray else executor, ray_address=ray_address, device=device)
     counts = manifest["counts"]
     typer.echo(f"dataset {out}: {counts['images']} images ({counts['rendered']} rendered, "
                f"{counts['redrawn_existing_images']} of them replacing images drawn from other inputs or damaged, "

@@ -207,7 +207,8 @@ def remove_stale_images(images_dir: Path, image_ids: np.ndarray) -> list[Path]:
 
 def build_dataset(config: DatasetConfig, out_dir: str | Path, workers: int = 1, force: bool = False,
                   use_ray: bool = False, progress: bool = True, config_path: str | Path | None = None,
-                  executor: str = "process", ray_address: str | None = None, render: bool = True) -> dict[str, Any]:
+                  executor: str = "process", ray_address: str | None = None, render: bool = True,
+                  device: str = "cpu") -> dict[str, Any]:
     """Write the dataset folder of ``config`` to ``out_dir`` (CONVENTIONS.md) and its ``manifest.json``.
 
     Parameters
@@ -220,6 +221,7 @@ def build_dataset(config: DatasetConfig, out_dir: str | Path, workers: int = 1, 
     config_path : the YAML file, hashed into the manifest.
     render : False writes poses, camera, catalogue and ground truth only (no images), for the
         geometry-only evaluation; set ``masks.coco_masks: false`` as well to skip the COCO masks.
+    device : where the renderer marches its rays (:func:`datagen.render.render_poses`).
 
     Returns
     -------
@@ -282,7 +284,7 @@ def build_dataset(config: DatasetConfig, out_dir: str | Path, workers: int = 1, 
         stale = remove_stale_images(out / "images", poses.image_id)
         render_result = render_poses(poses, camera, str(catalogue_used), str(out), config.render, force=force,
                                      workers=workers, executor=executor, ray_address=ray_address,
-                                     dem=config.catalogue.dem, progress=progress)
+                                     dem=config.catalogue.dem, progress=progress, device=device)
         timings["render_s"] = render_result.wall_s
 
     # Ground truth (the images just written are checked like external ones).

@@ -33,6 +33,7 @@ metre-level detail survives at lunar radii); the height function itself is numpy
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import time
@@ -145,18 +146,18 @@ def _sphere_roots(origin: torch.Tensor, rays: torch.Tensor, radius: float) -> tu
 
 #: Value noise lives on a periodic lattice of NOISE_PERIOD^3 nodes per octave (period 64 wavelengths).
 NOISE_PERIOD = 64
-_NOISE_VOLUMES: dict[int, torch.Tensor] = {}
+_NOISE_VOLUMES: dict[tuple[int, str], torch.Tensor] = {}
 
 
-def _noise_volume(seed: int) -> torch.Tensor:
+def _noise_volume(seed: int, device: torch.device | str = "cpu") -> torch.Tensor:
     """(1, 1, P+1, P+1, P+1) uniform values in [-1, 1], periodic (the last plane repeats the first)."""
-    volume = _NOISE_VOLUMES.get(seed)
+    volume = _NOISE_VOLUMES.get((seed, str(device)))
     if volume is None:
         rng = np.random.default_rng([0x57E11A, int(seed)])
         core = rng.uniform(-1.0, 1.0, (NOISE_PERIOD,) * 3).astype(np.float32)
         wrapped = np.pad(core, ((0, 1), (0, 1), (0, 1)), mode="wrap")
-        volume = torch.as_tensor(wrapped)[None, None].contiguous()
-        _NOISE_VOLUMES[seed] = volume
+        volume = torch.as_tensor(wrapped, device=device)[None, None].contiguous()
+        _NOISE_VOLUMES[(seed, str(device))] = volume
     return volume
 
 
@@ -170,7 +171,7 @@ def value_noise(points_m: torch.Tensor, wavelength_m: float, seed: int) -> torch
     lattice = torch.remainder(points_m.to(torch.float64) / wavelength_m, float(NOISE_PERIOD))
     coords = (lattice * (2.0 / NOISE_PERIOD) - 1.0).to(torch.float32)
     # grid_sample's 3D grid is (x, y, z) = (W, H, D) indices of the volume.
-    out = F.grid_sample(_noise_volume(seed), coords[None, None, None], mode="bilinear", padding_mode="border",
+    out = F.grid_sample(_noise_volume(seed, points_m.device), coords[None, None, None], mode="bilinear", padding_mode="border",
                         align_corners=True)
     return out.reshape(-1)
 
@@ -285,7 +286,7 @@ def _build_grid(terrain: Any, camera: Camera, position_moon: np.ndarray, R_moon_
     cv = -m + step * torch.arange(n_coarse_y, dtype=torch.float64)
     cvv, cuu = torch.meshgrid(cv, cu, indexing="ij")
     coarse_unit, _ = footprints(cuu, cvv)
-    coarse_moon = coarse_unit.reshape(-1, 3).numpy() @ R.T
+    coarse_moon = coarse_unit.reshape(-1, 3).cpu().numpy() @ R.T
     t_terrain = time.perf_counter()
     h = heights_at_unit(terrain, coarse_moon)
     stats["terrain_s"] = time.perf_counter() - t_terrain
@@ -447,8 +448,9 @@ def _march(grid: _HeightGrid, origins: torch.Tensor, dirs: torch.Tensor, s_end: 
 
 
 def render_view(terrain: Any, position_moon: np.ndarray, R_moon_from_cam: np.ndarray, sun_moon: np.ndarray,
-                camera: Camera, config: RenderConfig = RenderConfig(), image_seed: int = 0) -> RenderResult:
-    """Render one image (module docstring).
+                camera: Camera, config: RenderConfig = RenderConfig(), image_seed: int = 0,
+                device: str | torch.device = "cpu") -> RenderResult:
+    """Render one image (module docstring), its tensors on ``device`` (``cpu``, ``cuda``, ``cuda:1``).
 
     Parameters
     ----------
@@ -459,7 +461,35 @@ def render_view(terrain: Any, position_moon: np.ndarray, R_moon_from_cam: np.nda
     camera : intrinsics.
     config : renderer settings.
     image_seed : seeds the sensor noise (with ``config.seed``); the terrain does not depend on it.
+    device : where the ray marching runs; the terrain heights and the sensor model stay on the CPU
+        (numpy). Every tensor is made under ``torch.device(device)``, so the GPU path is the CPU
+        path's code.
     """
+    resolved = resolve_device(device)
+    # The CPU needs no device context (and skips its per-call dispatch): torch makes tensors there.
+    with torch.device(resolved) if resolved.type != "cpu" else contextlib.nullcontext():
+        return _render_view(terrain, position_moon, R_moon_from_cam, sun_moon, camera, config, image_seed)
+
+
+def resolve_device(device: str | torch.device) -> torch.device:
+    """A torch device from ``--device`` text; CUDA asked for where there is none is a one-line error."""
+    try:
+        resolved = torch.device(device)
+    except (RuntimeError, TypeError):
+        raise InputError(f"--device, value {str(device)!r}: expected cpu, cuda or cuda:N") from None
+    if resolved.type not in ("cpu", "cuda"):
+        raise InputError(f"--device, value {str(device)!r}: expected cpu, cuda or cuda:N")
+    if resolved.type == "cuda":
+        if not torch.cuda.is_available():
+            raise InputError(f"--device, value {str(device)!r}: CUDA is not available on this machine")
+        if resolved.index is not None and resolved.index >= torch.cuda.device_count():
+            raise InputError(f"--device, value {str(device)!r}: this machine has {torch.cuda.device_count()} "
+                             "CUDA devices")
+    return resolved
+
+
+def _render_view(terrain: Any, position_moon: np.ndarray, R_moon_from_cam: np.ndarray, sun_moon: np.ndarray,
+                 camera: Camera, config: RenderConfig, image_seed: int) -> RenderResult:
     started = time.perf_counter()
     stats: dict[str, float] = {}
     sun = np.asarray(sun_moon, dtype=float).reshape(3)
@@ -522,11 +552,11 @@ def render_view(terrain: Any, position_moon: np.ndarray, R_moon_from_cam: np.nda
         reflect = torch.where(in_shadow, torch.zeros_like(reflect), reflect)
         if grid.albedo is not None:
             reflect = reflect * grid.sample(grid.albedo, grid_xy)[:, 0]
-        flat_idx = idx.numpy()
-        image.reshape(-1)[flat_idx] = (config.brightness * reflect).numpy()
+        flat_idx = idx.cpu().numpy()
+        image.reshape(-1)[flat_idx] = (config.brightness * reflect).cpu().numpy()
         hit_map.reshape(-1)[flat_idx] = True
-        shadow_map.reshape(-1)[flat_idx] = in_shadow.numpy()
-        range_map.reshape(-1)[flat_idx] = dist.numpy()
+        shadow_map.reshape(-1)[flat_idx] = in_shadow.cpu().numpy()
+        range_map.reshape(-1)[flat_idx] = dist.cpu().numpy()
     stats["march_s"] = time.perf_counter() - t_march
     image = apply_sensor(image, config, image_seed)
     stats["total_s"] = time.perf_counter() - started
@@ -584,17 +614,20 @@ def _base_terrain(catalogue_path: str | None, dem: str | None) -> Any:
     return FlatSphere()
 
 
-def _init_worker(catalogue_path: str | None, dem: str | None, config: RenderConfig, camera: dict, threads: int) -> None:
+def _init_worker(catalogue_path: str | None, dem: str | None, config: RenderConfig, camera: dict, threads: int,
+                 device: str = "cpu") -> None:
     """Process initialiser: one terrain per process (its k-d trees are built once)."""
     torch.set_num_threads(max(1, int(threads)))
+    _WORKER["device"] = device
     _WORKER["terrain"] = _base_terrain(catalogue_path, dem)
     _WORKER["config"] = config
     _WORKER["camera"] = Camera.from_dict(camera)
 
 
-def _init_with_terrain(terrain: Any, config: RenderConfig, camera: dict, threads: int) -> None:
+def _init_with_terrain(terrain: Any, config: RenderConfig, camera: dict, threads: int, device: str = "cpu") -> None:
     """In-process initialiser with a height model already in memory."""
     torch.set_num_threads(max(1, int(threads)))
+    _WORKER["device"] = device
     _WORKER["terrain"] = terrain
     _WORKER["config"] = config
     _WORKER["camera"] = Camera.from_dict(camera)
@@ -608,7 +641,8 @@ def _render_task(task: tuple[int, list, list, list, str, str]) -> tuple[int, flo
     image_id, position, R, sun, path, fingerprint = task
     try:
         result = render_view(_WORKER["terrain"], np.asarray(position), np.asarray(R), np.asarray(sun),
-                             _WORKER["camera"], _WORKER["config"], image_seed=image_id)
+                             _WORKER["camera"], _WORKER["config"], image_seed=image_id,
+                             device=_WORKER.get("device", "cpu"))
         png = with_text(encode_png(result.image, _WORKER["config"].bit_depth), FINGERPRINT_KEY, fingerprint)
         atomic_write_bytes(path, png)
         return image_id, float(result.stats["total_s"]), None
@@ -712,7 +746,7 @@ class RenderRunResult:
 def render_poses(poses: Any, camera: Camera, catalogue_path: str | None, out_dir: str, config: RenderConfig,
                  force: bool = False, workers: int = 1, use_ray: bool = False, threads: int | None = None,
                  dem: str | None = None, progress: bool = True, terrain: Any = None, executor: str = "process",
-                 ray_address: str | None = None, terrain_key: Any = None) -> RenderRunResult:
+                 ray_address: str | None = None, terrain_key: Any = None, device: str = "cpu") -> RenderRunResult:
     """Render every pose of a :class:`datagen.random_poses.PoseSet` to ``out_dir/images/{image_id:06d}.png``.
 
     Resumable: an existing image is kept only when it is a whole PNG (every chunk's CRC, ``IEND``
@@ -738,6 +772,9 @@ def render_poses(poses: Any, camera: Camera, catalogue_path: str | None, out_dir
     config : the render settings.
     force, workers, use_ray, threads, dem, progress, terrain, executor, ray_address, terrain_key :
         as above.
+    device : where each worker marches its rays (``cpu``, ``cuda``, ``cuda:N``; see
+        :func:`render_view`). The fingerprint does not name it: a GPU image is the CPU image to
+        within float32 rounding, so images of either are kept on resume.
 
     Returns
     -------
@@ -751,6 +788,7 @@ def render_poses(poses: Any, camera: Camera, catalogue_path: str | None, out_dir
     if dem is not None and not _is_embedded_dem(dem) and not Path(dem).is_file():
         raise InputError(f"--dem, {str(dem)!r}: DEM file not found")
     check_render_memory(camera, config)
+    device = str(resolve_device(device))
     identity = terrain_key if terrain_key is not None else terrain_identity(catalogue_path, dem)
     camera_dict = camera.to_dict()
     images = Path(out_dir) / "images"
@@ -781,7 +819,7 @@ def render_poses(poses: Any, camera: Camera, catalogue_path: str | None, out_dir
         # One torch thread per process: intra-op threads spin badly on a shared or busy machine;
         # use --workers for parallelism.
         threads = 1
-    init_args = (catalogue_path, dem, config, camera.to_dict(), threads)
+    init_args = (catalogue_path, dem, config, camera.to_dict(), threads, device)
     failed: dict[int, str] = {}
     seconds: list[float] = []
 
@@ -799,7 +837,7 @@ def render_poses(poses: Any, camera: Camera, catalogue_path: str | None, out_dir
     if terrain is not None:
         if workers > 1 or executor != "process":
             raise ValueError("an in-memory terrain renders in this process only (workers=1, executor='process')")
-        init, init_arguments = _init_with_terrain, (terrain, config, camera.to_dict(), threads)
+        init, init_arguments = _init_with_terrain, (terrain, config, camera.to_dict(), threads, device)
     previous = torch.get_num_threads()
     try:
         run_items(tasks, _render_task, init=init, init_args=init_arguments, workers=workers, executor=executor,
@@ -816,7 +854,7 @@ def render_images(poses_path: str | Path, out_dir: str | Path, config: RenderCon
                   camera_path: str | Path | None = None, catalogue_path: str | Path | None = None,
                   dem: str | Path | None = None, limit: int | None = None, force: bool = False, workers: int = 1,
                   executor: str = "process", ray_address: str | None = None,
-                  progress: bool = True) -> RenderRunResult:
+                  progress: bool = True, device: str = "cpu") -> RenderRunResult:
     """``datagen render``: render the poses of a ``poses.parquet`` and write ``render_manifest.json``.
 
     Parameters
@@ -830,7 +868,7 @@ def render_images(poses_path: str | Path, out_dir: str | Path, config: RenderCon
     catalogue_path : ``catalogue.parquet`` whose terrain is drawn (None: the bare sphere or ``dem``).
     dem : base DEM instead of the catalogue's own.
     limit : render only the first ``limit`` poses (None: all).
-    force, workers, executor, ray_address, progress : :func:`render_poses`.
+    force, workers, executor, ray_address, progress, device : :func:`render_poses`.
 
     Returns
     -------
@@ -856,7 +894,7 @@ def render_images(poses_path: str | Path, out_dir: str | Path, config: RenderCon
         raise InputError(f"--dem, {str(dem)!r}: DEM file not found")
     result = render_poses(pose_set, camera, str(catalogue_path) if catalogue_path else None, str(out), config,
                           force=force, workers=workers, executor=executor, ray_address=ray_address,
-                          dem=str(dem) if dem else None, progress=progress)
+                          dem=str(dem) if dem else None, progress=progress, device=device)
     out.mkdir(parents=True, exist_ok=True)
     inputs: dict[str, Any] = {"poses": poses_path, "camera": camera_path}
     if catalogue_path is not None:
@@ -867,6 +905,6 @@ def render_images(poses_path: str | Path, out_dir: str | Path, config: RenderCon
         "datagen render", config=to_mapping(config), seeds={"render": config.seed}, inputs=inputs,
         counts={"rendered": result.rendered, "kept_existing": result.skipped_existing, "failed": len(result.failed),
                 "redrawn_existing": len(result.redrawn)},
-        redrawn={f"{k:06d}": v for k, v in result.redrawn.items()},
+        redrawn={f"{k:06d}": v for k, v in result.redrawn.items()}, device=device,
         seconds_per_image=result.seconds_per_image, wall_s=result.wall_s, workers=workers))
     return result

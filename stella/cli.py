@@ -132,7 +132,7 @@ def evaluate_command(
     executor: str = typer.Option("process", "--executor", help="process (a local process pool) or ray."),
     ray_address: Optional[str] = typer.Option(None, "--ray-address", help="Ray cluster to join "
                                                                           "(default $RAY_ADDRESS, else a local one)."),
-    device: str = typer.Option("cpu", "--device", help="cpu or cuda (detection)."),
+    device: str = typer.Option("cpu", "--device", help="cpu or cuda (detection, and rendering with --orbit-days)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show progress bars."),
 ) -> None:
     """A detector judged end to end: detect -> priors -> locate -> OD -> metrics -> report."""

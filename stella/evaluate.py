@@ -155,7 +155,8 @@ class StageLog:
 # -- the dataset stage -------------------------------------------------------------------------------
 
 def _orbit_dataset(run_dir: Path, days: float, rendered: bool, workers: int, executor: str,
-                   ray_address: str | None, progress: bool, log: StageLog, echo) -> tuple[Path, bool]:
+                   ray_address: str | None, progress: bool, log: StageLog, echo,
+                   device: str = "cpu") -> tuple[Path, bool]:
     """The first ``days`` of the CRESENT-365 orbit as a dataset folder under the run folder
     (and whether it was built now)."""
     from datagen.dataset import build_dataset, load_dataset_config, orbit_poses
@@ -179,7 +180,7 @@ def _orbit_dataset(run_dir: Path, days: float, rendered: bool, workers: int, exe
         overrides = [f"limit={limit}"] + ([] if rendered else ["masks.coco_masks=false"])
         config = load_dataset_config(config_path, overrides)
         build_dataset(config, folder, workers=workers, executor=executor, ray_address=ray_address,
-                      progress=progress, config_path=config_path, render=rendered)
+                      progress=progress, config_path=config_path, render=rendered, device=device)
 
     ran = log.run("dataset", key, outputs, work, echo)
     return folder, ran
@@ -233,7 +234,7 @@ def evaluate(run_dir: str | Path, detector: str, config: EvaluateConfig, dataset
     catalogue : the catalogue (default: the dataset's).
     workers, executor, ray_address : :func:`stella.io.runner.run_items` for rendering, detection
         and location.
-    device : ``cpu`` or ``cuda`` (detection).
+    device : ``cpu`` or ``cuda``: detection, and the rendering of an ``orbit_days`` dataset.
     progress : show progress bars.
     echo : prints one line per stage (run or reused).
 
@@ -268,7 +269,7 @@ def evaluate(run_dir: str | Path, detector: str, config: EvaluateConfig, dataset
         raise InputError("--dataset / --orbit-days: give exactly one of them")
     if orbit_days is not None:
         dataset_dir, built = _orbit_dataset(run, float(orbit_days), not simulated, workers, executor, ray_address,
-                                            progress, log, echo)
+                                            progress, log, echo, device=device)
         if built:
             ran.append("dataset")
     dataset = Dataset(dataset_dir)

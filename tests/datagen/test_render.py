@@ -201,3 +201,45 @@ def test_render_images_alone_writes_the_render_manifest(tmp_path):
     assert manifest["stage"] == "datagen render" and manifest["counts"]["rendered"] == 1
     assert manifest["config"]["grid_margin_px"] == 16
     assert manifest["inputs"]["camera"]["sha256"] == sha256_file(tmp_path / "camera.json")
+
+
+@pytest.mark.parametrize("device", ["tpu", "cuda:x", "meta"])
+def test_render_refuses_a_device_it_cannot_use_in_one_line(device):
+    from stella.errors import InputError
+
+    terrain, _ = _one_crater_world()
+    position, R, east, north, up = _pose(20.0)
+    with pytest.raises(InputError, match=r"--device, value .*expected cpu, cuda or cuda:N"):
+        render_view(terrain, position, R, up, Camera.from_fov(16, 16, 20.0), CLEAN, device=device)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
+def test_datagen_render_on_cuda_without_cuda_is_one_line_and_exit_2(tmp_path, capsys):
+    from datagen.cli import app
+    from stella.cli_support import run_app
+    from stella.io import atomic_write_json, atomic_write_table
+
+    camera = Camera.from_fov(16, 16, 20.0)
+    position, R, east, north, up = _pose(20.0)
+    atomic_write_table(tmp_path / "poses.parquet", pose_table_from_arrays([0], position[None], R[None], up[None]))
+    atomic_write_json(tmp_path / "camera.json", camera.to_dict())
+    with pytest.raises(SystemExit) as exit_info:
+        run_app(app, ["render", "--poses", str(tmp_path / "poses.parquet"), "--out", str(tmp_path / "run"),
+                      "--device", "cuda"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exit_info.value.code == 2 and len(err) == 1, err
+    assert "--device, value 'cuda': CUDA is not available" in err[0]
+    assert not (tmp_path / "run" / "images").exists() or not any((tmp_path / "run" / "images").iterdir())
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_the_gpu_image_is_the_cpu_image_within_one_grey_level():
+    terrain, _ = _one_crater_world()
+    camera = Camera.from_fov(256, 256, 20.0)
+    position, R, east, north, up = _pose(30.0)
+    sun = (up + east) / np.sqrt(2.0)
+    config = RenderConfig(read_noise=0.0, shot_noise=0.0, blur_sigma_px=0.6)
+    cpu = render_view(terrain, position, R, sun, camera, config, device="cpu").image
+    gpu = render_view(terrain, position, R, sun, camera, config, device="cuda").image
+    grey = np.abs(np.round(cpu * 255).astype(int) - np.round(gpu * 255).astype(int))
+    assert grey.max() <= 1, int(grey.max())
