@@ -88,7 +88,7 @@ def detect_command(
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Crater detection: masks of a checkpoint's Mask R-CNN -> ellipses (detections.parquet)."""
-    from stella.detect import detect_images, images_of_dataset, images_of_folder
+    from stella.detect import detect_images, images_of_dataset, images_of_folder, sun_in_images
     from stella.errors import InputError
     from stella.io import check_writable
     from stella.io.dataset import Dataset
@@ -103,12 +103,14 @@ def detect_command(
 
         if not torch.cuda.is_available():
             raise InputError("--device cuda: no CUDA device is available here")
+    sun = None
     if dataset is not None:
         items, source = images_of_dataset(Dataset(dataset), split), str(dataset)
+        sun = sun_in_images(Dataset(dataset).poses)
     else:
         items, source = images_of_folder(images), str(images)
     result = detect_images(checkpoint, items, out, threshold=threshold, device=device, workers=workers,
-                           executor=executor, ray_address=ray_address, progress=progress, source=source)
+                           executor=executor, ray_address=ray_address, progress=progress, source=source, sun=sun)
     typer.echo(f"detect: {result.n_detections} craters in {result.n_images} images "
                f"({result.n_detections / max(result.n_images, 1):.1f} per image) at threshold {result.threshold:.2f}, "
                f"{result.seconds_per_image:.2f} s per image -> {result.out}")

@@ -75,6 +75,25 @@ def images_of_dataset(dataset: Dataset, split: str | None = None) -> list[tuple[
     return items
 
 
+def sun_in_images(poses) -> dict[int, tuple[float, float, float]]:
+    """Each image's Sun as the detector's calibration needs it: ``{image_id: (ux, uy, solar_deg)}``.
+
+    ``(ux, uy)``: the unit direction towards the Sun in the image (+x right, +y down), from the
+    Sun vector and the attitude (``R_moon_from_cam.T @ sun``, its x and y); ``solar_deg``: the
+    poses' ``solar_angle_deg`` (NaN when the table has none). The Sun is known from the ephemeris
+    and the attitude from the star tracker, so a spacecraft has the same numbers.
+    """
+    sun_cam = np.einsum("nji,nj->ni", np.asarray(poses.R_moon_from_cam, float), np.asarray(poses.sun_moon, float))
+    planar = np.linalg.norm(sun_cam[:, :2], axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        direction = sun_cam[:, :2] / planar[:, None]
+    direction[~(planar > 1e-6)] = np.nan
+    names = poses.table.column_names
+    solar = (poses.table.column("solar_angle_deg").to_numpy(zero_copy_only=False).astype(float)
+             if "solar_angle_deg" in names else np.full(len(poses), np.nan))
+    return {int(i): (float(d[0]), float(d[1]), float(a)) for i, d, a in zip(poses.image_id, direction, solar)}
+
+
 def prediction_to_ellipses(prediction, bias: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Ellipses (N, 5) and scores (N,) of one image's predicted masks (degenerate masks dropped).
 
@@ -112,26 +131,25 @@ def _init_detector(checkpoint: str, device: str, threads: int | None) -> None:
     """Runner ``init``: load the detector once per worker."""
     import torch
 
-    from training.checkpoint import ellipse_bias, load_detector
+    from training.checkpoint import load_detector
 
     if threads is not None:
         torch.set_num_threads(int(threads))
-    _WORKER["model"], ckpt = load_detector(checkpoint, device=device)
-    _WORKER["bias"] = ellipse_bias(ckpt)
+    _WORKER["model"], _ = load_detector(checkpoint, device=device)
     _WORKER["device"] = device
 
 
-def _detect_task(item: tuple[int, str, float]) -> tuple[int, np.ndarray, np.ndarray, float]:
+def _detect_task(item: tuple[int, str, float, tuple]) -> tuple[int, np.ndarray, np.ndarray, float]:
     """Runner ``task``: one image -> (image_id, ellipses (N, 5), scores (N,), inference s)."""
     from training.data import load_image
     from training.inference import predict
 
-    image_id, path, threshold = item
+    image_id, path, threshold, offsets = item
     image = load_image(path)
     started = time.perf_counter()
     prediction = predict(_WORKER["model"], [image], device=_WORKER["device"])[0].above(threshold)
     seconds = time.perf_counter() - started
-    ellipses, scores = prediction_to_ellipses(prediction, _WORKER.get("bias"))
+    ellipses, scores = prediction_to_ellipses(prediction, np.asarray(offsets, dtype=float))
     return int(image_id), ellipses, scores, seconds
 
 
@@ -153,7 +171,8 @@ def detections_table(results: Sequence[tuple[int, np.ndarray, np.ndarray, float]
 def detect_images(checkpoint: str | Path, items: Sequence[tuple[int, Path]], out: str | Path,
                   threshold: float | None = None, device: str = "cpu", threads: int | None = 1,
                   workers: int = 1, executor: str = "process", ray_address: str | None = None,
-                  progress: bool = True, source: str | None = None) -> DetectResult:
+                  progress: bool = True, source: str | None = None,
+                  sun: dict[int, tuple[float, float, float]] | None = None) -> DetectResult:
     """Detect craters on ``items`` = ``[(image_id, path), ...]`` and write ``out`` (Parquet).
 
     Parameters
@@ -166,13 +185,15 @@ def detect_images(checkpoint: str | Path, items: Sequence[tuple[int, Path]], out
     device : ``cpu`` or ``cuda``.
     threads : torch threads per worker (1 keeps workers from oversubscribing the cores).
     workers, executor, ray_address : :func:`stella.io.runner.run_items` (resumable chunks).
+    sun : each image's Sun (:func:`sun_in_images`) for the Sun-dependent part of the checkpoint's
+        ellipse calibration; images without one get its constant part only.
 
     Returns
     -------
     DetectResult : counts, the threshold used and the mean inference time per image.
     """
     from stella.io.runner import remove_chunks, run_items
-    from training.checkpoint import load_checkpoint
+    from training.checkpoint import ellipse_offsets, load_checkpoint
 
     started = time.perf_counter()
     out = Path(out)
@@ -186,10 +207,13 @@ def detect_images(checkpoint: str | Path, items: Sequence[tuple[int, Path]], out
     checkpoint_sha = sha256_file(checkpoint)
     from training.inference import ELLIPSE_FIT
 
+    sun = sun or {}
+    tasks = [(int(image_id), str(path), float(threshold),
+              tuple(float(v) for v in ellipse_offsets(ckpt, sun.get(int(image_id))))) for image_id, path in items]
+    offsets_sha = hashlib.sha256(repr([task[3] for task in tasks]).encode()).hexdigest()
     key = {"checkpoint": checkpoint_sha, "threshold": threshold, "images": _images_key(items), "device": device,
-           "ellipse_fit": ELLIPSE_FIT}
+           "ellipse_fit": ELLIPSE_FIT, "ellipse_offsets": offsets_sha}
     chunk_dir = out.with_name(f".{out.name}.parts")
-    tasks = [(int(image_id), str(path), float(threshold)) for image_id, path in items]
     results = run_items(tasks, _detect_task, init=_init_detector, init_args=(str(checkpoint), device, threads),
                         workers=workers, executor=executor, ray_address=ray_address, chunk_size=CHUNK_IMAGES,
                         chunk_dir=chunk_dir, key=key, progress="detect" if progress else None, unit="image")

@@ -290,7 +290,7 @@ def evaluate(run_dir: str | Path, detector: str, config: EvaluateConfig, dataset
                 dataset.root, detections, noise, config.simulated.seed), echo):
             ran.append("detect")
     else:
-        from stella.detect import detect_images, images_of_dataset
+        from stella.detect import detect_images, images_of_dataset, sun_in_images
         from training.inference import ELLIPSE_FIT
 
         items = images_of_dataset(dataset)
@@ -305,6 +305,7 @@ def evaluate(run_dir: str | Path, detector: str, config: EvaluateConfig, dataset
             from training.evaluation import evaluate_checkpoint
 
             result = detect_images(checkpoint, items, detections, threshold=config.detector_threshold, device=device,
+                                   sun=sun_in_images(dataset.poses),
                                    workers=workers, executor=executor, ray_address=ray_address, progress=progress,
                                    source=str(dataset.root))
             if result.n_detections == 0:

@@ -91,13 +91,38 @@ def export_checkpoint(source: str | Path, destination: str | Path, half: bool = 
 
 
 def ellipse_bias(checkpoint: dict[str, Any]) -> np.ndarray:
-    """The checkpoint's ellipse calibration ``[x, y, a, b]`` px (zeros when it has none).
+    """The constant part of a checkpoint's ellipse calibration, ``[x, y, a, b]`` px (zeros when none).
 
     ``train calibrate`` measures it: the median error (fitted minus true) of the detector's
-    true-positive ellipses on a calibration split. :func:`apply_ellipse_bias` subtracts it.
+    true-positive ellipses on a calibration split. :func:`ellipse_offsets` adds the part that
+    follows the Sun.
     """
     bias = checkpoint.get("ellipse_bias") or {}
     return np.array([float(bias.get(k, 0.0)) for k in ELLIPSE_BIAS_FIELDS])
+
+
+def ellipse_offsets(checkpoint: dict[str, Any], sun: tuple[float, float, float] | None = None) -> np.ndarray:
+    """What to subtract from one image's ellipses, ``[x, y, a, b]`` px.
+
+    The constant part (:func:`ellipse_bias`), plus, when the calibration has a ``by_solar_angle``
+    table and the image's Sun is known (``sun = (ux, uy, solar_angle_deg)``: the unit direction
+    towards the Sun in the image, +x right, +y down, and the Sun's angle from the zenith at the
+    boresight), the median along-Sun and across-Sun centre errors and axis errors of the
+    calibration craters seen under the same Sun angle. Low Suns shift masks towards the lit rim;
+    a constant cannot follow that.
+    """
+    offsets = ellipse_bias(checkpoint)
+    table = (checkpoint.get("ellipse_bias") or {}).get("by_solar_angle")
+    if not table or sun is None or not np.all(np.isfinite(sun)):
+        return offsets
+    ux, uy, solar = (float(v) for v in sun)
+    edges = np.asarray(table["edges_deg"], dtype=float)
+    k = int(np.searchsorted(edges, solar, side="right")) - 1
+    if not 0 <= k < edges.size - 1:
+        return offsets
+    along, across = float(table["along_sun_px"][k]), float(table["across_sun_px"][k])
+    return offsets + np.array([along * ux - across * uy, along * uy + across * ux,
+                               float(table["a_px"][k]), float(table["b_px"][k])])
 
 
 def apply_ellipse_bias(ellipses: np.ndarray, bias: np.ndarray) -> np.ndarray:
@@ -196,5 +221,13 @@ def _calibration_text(checkpoint: dict[str, Any]) -> str:
     if not bias:
         return "none"
     values = ", ".join(f"{k[0]} {bias[k]:+.3f}" for k in ELLIPSE_BIAS_FIELDS)
-    return (f"{values} px subtracted (median error of {bias.get('true_positives')} true positives on "
+    text = (f"{values} px subtracted (median error of {bias.get('true_positives')} true positives on "
             f"`{bias.get('dataset')}`, split {bias.get('split')}, at threshold {bias.get('threshold', float('nan')):.2f})")
+    table = bias.get("by_solar_angle")
+    if table:
+        edges = table["edges_deg"]
+        rows = "; ".join(f"{edges[k]:g}-{edges[k + 1]:g} deg: along {table['along_sun_px'][k]:+.2f}, across "
+                         f"{table['across_sun_px'][k]:+.2f}, a {table['a_px'][k]:+.2f}, b {table['b_px'][k]:+.2f} "
+                         f"({table['true_positives'][k]})" for k in range(len(edges) - 1))
+        text += f"; and by solar angle, px (true positives): {rows}"
+    return text

@@ -78,8 +78,8 @@ def evaluate_command(
 @app.command("calibrate")
 def calibrate_command(
     checkpoint: Path = typer.Option(..., "--checkpoint", help="A train cda checkpoint (.pt)."),
-    dataset: Path = typer.Option(..., "--dataset", "-d", help="Calibration images: a dataset folder with "
-                                                              "annotations.json the detector was not trained on."),
+    dataset: List[Path] = typer.Option(..., "--dataset", "-d", help="Calibration images: a dataset folder with "
+                                       "annotations.json the detector was not trained on (repeatable)."),
     out: Path = typer.Option(..., "--out", "-o", help="The calibrated checkpoint (may be --checkpoint itself)."),
     split: str = typer.Option("val", "--split", help="train, val, test or all."),
     limit: Optional[int] = typer.Option(None, "--limit", help="At most this many images of the split."),
@@ -87,7 +87,8 @@ def calibrate_command(
     workers: int = typer.Option(1, "--workers", help="Worker processes (each one torch thread)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
-    """Measure the detector's ellipse bias (median fitted minus true x, y, a, b) and store it in the checkpoint."""
+    """Measure the detector's ellipse bias (median fitted minus true x, y, a, b; by solar angle along and across the
+    Sun) and store it in the checkpoint; stella detect subtracts it."""
     from stella.io import check_writable
     from training.evaluation import calibrate_checkpoint
 
@@ -97,6 +98,14 @@ def calibrate_command(
     typer.echo(f"ellipse bias over {bias['true_positives']} true positives of {bias['images']} images: "
                + ", ".join(f"{k} {bias[k]:+.3f}" for k in ("x_px", "y_px", "a_px", "b_px"))
                + f" px; stella detect subtracts it -> {out}")
+    table = bias.get("by_solar_angle")
+    if table:
+        edges = table["edges_deg"]
+        for k in range(len(edges) - 1):
+            if table["true_positives"][k]:
+                typer.echo(f"  solar angle {edges[k]:g}-{edges[k + 1]:g} deg ({table['true_positives'][k]} true "
+                           f"positives): along-Sun {table['along_sun_px'][k]:+.3f}, across {table['across_sun_px'][k]:+.3f}, "
+                           f"a {table['a_px'][k]:+.3f}, b {table['b_px'][k]:+.3f} px")
 
 
 @app.command("export")

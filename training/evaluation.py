@@ -14,6 +14,7 @@ import math
 import tempfile
 import time
 from pathlib import Path
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -96,7 +97,7 @@ def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: 
                         out: str | Path | None = None, threshold: float | None = None, limit: int | None = None,
                         device: str = "cpu", progress: bool = True, thresholds=DEFAULT_THRESHOLDS,
                         workers: int = 1, executor: str = "process", ray_address: str | None = None,
-                        threads: int | None = 1) -> dict:
+                        threads: int | None = 1, samples: list | None = None) -> dict:
     """Evaluate a detector checkpoint on a dataset split; returns (and writes) the report dict.
 
     Parameters
@@ -107,18 +108,22 @@ def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: 
     threshold : report at this confidence; None: the threshold of best F1 on this split.
     limit : at most this many images (evenly over the split).
     workers, executor, ray_address : :func:`stella.io.runner.run_items` (one torch thread each).
+    samples : if a list, it is extended with one row per true positive at the threshold,
+        ``[dx, dy, da, db, ux, uy, solar_deg]``: the uncorrected fit's errors (px) and its image's
+        Sun (:func:`stella.detect.sun_in_images`), what :func:`calibrate_checkpoint` fits.
     """
+    from stella.detect import sun_in_images
     from stella.io.runner import run_items
-    from training.checkpoint import apply_ellipse_bias, ellipse_bias, load_checkpoint
+    from training.checkpoint import apply_ellipse_bias, ellipse_bias, ellipse_offsets, load_checkpoint
     from training.train import pick_validation_ids
 
     started = time.perf_counter()
     dataset = Dataset(dataset_dir)
     dataset.require("annotations.json")
     ckpt = load_checkpoint(checkpoint)
-    bias = ellipse_bias(ckpt)
     ids = pick_validation_ids(dataset, split, limit)
     poses = dataset.poses
+    sun = sun_in_images(poses)
     solar = {}
     if "solar_angle_deg" in poses.table.column_names:
         values = poses.table.column("solar_angle_deg").to_numpy(zero_copy_only=False)
@@ -158,6 +163,8 @@ def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: 
             row[1] += p
             row[2] += tp
             row[3] += g
+        image_sun = sun.get(rec["image_id"])
+        offsets = ellipse_offsets(ckpt, image_sun)
         found = np.zeros(g, dtype=bool)
         found[rec["matched"][tp_mask]] = True
         for gi in range(g):
@@ -170,7 +177,9 @@ def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: 
             raw, gt = rec["fits"][d], rec["gt"][rec["matched"][d]]
             if np.isfinite(raw).all() and np.isfinite(gt).all():
                 raw_signed.append(raw[:4] - gt[:4])
-                fit = apply_ellipse_bias(raw[None], bias)[0]  # as stella detect writes it
+                if samples is not None:
+                    samples.append([*(raw[:4] - gt[:4]), *(image_sun if image_sun is not None else (np.nan,) * 3)])
+                fit = apply_ellipse_bias(raw[None], offsets)[0]  # as stella detect writes it
                 errors.append([math.hypot(fit[0] - gt[0], fit[1] - gt[1]), fit[2] - gt[2], fit[3] - gt[3],
                                _angle_error(fit[4], gt[4]) if gt[2] / gt[3] > 1.2 else np.nan, gt[2],
                                fit[0] - gt[0], fit[1] - gt[1]])
@@ -204,7 +213,7 @@ def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: 
                     "mean": float(np.mean(values))}
         report["ellipse_quality"] = {
             "true_positives": int(err.shape[0]),
-            "calibration_px": {k: float(v) for k, v in zip(ELLIPSE_BIAS_FIELDS, bias)},
+            "calibration_px": {k: float(v) for k, v in zip(ELLIPSE_BIAS_FIELDS, ellipse_bias(ckpt))},
             "x_error_px": stats(err[:, 5]), "y_error_px": stats(err[:, 6]),
             "centre_error_px": stats(err[:, 0]), "a_error_px": stats(err[:, 1]), "b_error_px": stats(err[:, 2]),
             "abs_a_error_px": stats(np.abs(err[:, 1])), "abs_b_error_px": stats(np.abs(err[:, 2])),
@@ -221,23 +230,28 @@ def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: 
     return report
 
 
-def calibrate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, out: str | Path, split: str = "val",
-                         limit: int | None = None, device: str = "cpu", progress: bool = True, workers: int = 1,
-                         executor: str = "process", ray_address: str | None = None,
+def calibrate_checkpoint(checkpoint: str | Path, dataset_dirs: str | Path | Sequence[str | Path], out: str | Path,
+                         split: str = "val", limit: int | None = None, device: str = "cpu", progress: bool = True,
+                         workers: int = 1, executor: str = "process", ray_address: str | None = None,
                          min_true_positives: int = 50) -> dict:
-    """Measure a detector's ellipse bias on a calibration split and write the checkpoint with it.
+    """Measure a detector's ellipse bias on calibration images and write the checkpoint with it.
 
-    The bias is the median error (fitted minus true, px) of the x, y, a and b of the true
-    positives at the checkpoint's threshold, the fits taken without any earlier calibration;
-    ``stella detect`` subtracts it from every ellipse. Small systematic errors matter: a
-    quarter of a pixel on every crater moves a pose by about 25 m at 100 km, and no orbit fit
-    averages it away. Use a split the detector was not trained on (the validation split, or a
-    separate calibration dataset).
+    The constant part is the median error (fitted minus true, px) of the x, y, a and b of the
+    true positives at the checkpoint's threshold, the fits taken without any earlier
+    calibration. Where the images have a Sun (poses with ``sun_*`` and ``solar_angle_deg``),
+    what is left is also binned by solar angle (``SOLAR_BINS_DEG``): the median centre error
+    along and across the Sun's direction in the image and the median axis errors, for bins of
+    at least ``MIN_BIN_TRUE_POSITIVES`` craters (others 0). ``stella detect`` subtracts the
+    constant and the row of each image's solar angle (:func:`training.checkpoint.ellipse_offsets`).
+    Small systematic errors matter: a quarter of a pixel on every crater moves a pose by about
+    25 m at 100 km, and no orbit fit averages it away. Use images the detector was not trained on
+    (the validation split, or separate calibration datasets), lit as the images to be navigated.
 
     Parameters
     ----------
     checkpoint : a ``train cda`` checkpoint; ``out`` gets a copy of it with ``ellipse_bias`` set.
-    dataset_dir, split, limit : the calibration images (a dataset folder with annotations.json).
+    dataset_dirs, split, limit : the calibration images: one or more dataset folders with
+        annotations.json, the same split (and at most ``limit`` images) of each.
     device, workers, executor, ray_address : as :func:`evaluate_checkpoint`.
     min_true_positives : fewer true positives than this is an error (a median of a handful of
         craters is no calibration).
@@ -245,26 +259,62 @@ def calibrate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, out: s
     Returns
     -------
     dict : the ``ellipse_bias`` stored: ``x_px, y_px, a_px, b_px``, ``true_positives``,
-        ``images``, ``dataset``, ``split`` and ``threshold``.
+        ``images``, ``dataset`` (the folders, comma-separated), ``split``, ``threshold`` and,
+        when the images have a Sun, ``by_solar_angle`` (``edges_deg``, ``along_sun_px``,
+        ``across_sun_px``, ``a_px``, ``b_px``, ``true_positives``, one value per bin).
     """
     from training.checkpoint import load_checkpoint, save_checkpoint
 
+    folders = [Path(dataset_dirs)] if isinstance(dataset_dirs, (str, Path)) else [Path(d) for d in dataset_dirs]
     ckpt = load_checkpoint(checkpoint)
     threshold = float(ckpt.get("threshold", 0.5))
     uncalibrated = {k: v for k, v in ckpt.items() if k != "ellipse_bias"}
+    rows: list = []
+    images = 0
     with tempfile.TemporaryDirectory() as tmp:  # evaluate the uncorrected fits
         plain = save_checkpoint(Path(tmp) / "uncalibrated.pt", uncalibrated)
-        report = evaluate_checkpoint(plain, dataset_dir, split=split, threshold=threshold, limit=limit,
-                                     device=device, progress=progress, workers=workers, executor=executor,
-                                     ray_address=ray_address)
-    raw = report.get("ellipse_bias_raw_px")
-    if not raw or raw["true_positives"] < min_true_positives:
-        found = raw["true_positives"] if raw else 0
-        raise InputError(f"{dataset_dir}: split '{split}' gives {found} true positives at threshold {threshold:.2f}; "
-                         f"a calibration needs at least {min_true_positives}")
-    bias = {**raw, "images": report["images"], "dataset": str(dataset_dir), "split": split, "threshold": threshold}
+        for folder in folders:
+            report = evaluate_checkpoint(plain, folder, split=split, threshold=threshold, limit=limit,
+                                         device=device, progress=progress, workers=workers, executor=executor,
+                                         ray_address=ray_address, samples=rows)
+            images += report["images"]
+    names = ", ".join(str(f) for f in folders)
+    samples = np.array(rows, dtype=float).reshape(-1, 7)
+    if samples.shape[0] < min_true_positives:
+        raise InputError(f"{names}: split '{split}' gives {samples.shape[0]} true positives at threshold "
+                         f"{threshold:.2f}; a calibration needs at least {min_true_positives}")
+    constant = np.median(samples[:, :4], axis=0)
+    bias: dict[str, Any] = {**{k: float(v) for k, v in zip(ELLIPSE_BIAS_FIELDS, constant)},
+                            "true_positives": int(samples.shape[0]), "images": images, "dataset": names,
+                            "split": split, "threshold": threshold}
+    table = _solar_angle_table(samples, constant)
+    if table is not None:
+        bias["by_solar_angle"] = table
     save_checkpoint(out, {**uncalibrated, "ellipse_bias": bias})
     return bias
+
+
+#: A solar-angle bin of the calibration needs this many true positives; fewer leave it at zero.
+MIN_BIN_TRUE_POSITIVES = 200
+
+
+def _solar_angle_table(rows: np.ndarray, constant: np.ndarray) -> dict | None:
+    """The Sun-dependent part of a calibration from ``[dx, dy, da, db, ux, uy, solar]`` rows (or None)."""
+    known = np.isfinite(rows[:, 4:7]).all(axis=1)
+    if not known.any():
+        return None
+    r = rows[known, :4] - constant
+    ux, uy, solar = rows[known, 4], rows[known, 5], rows[known, 6]
+    along, across = r[:, 0] * ux + r[:, 1] * uy, -r[:, 0] * uy + r[:, 1] * ux
+    table: dict[str, list] = {"edges_deg": [float(e) for e in SOLAR_BINS_DEG], "along_sun_px": [], "across_sun_px": [],
+                              "a_px": [], "b_px": [], "true_positives": []}
+    for lo, hi in zip(SOLAR_BINS_DEG[:-1], SOLAR_BINS_DEG[1:]):
+        m = (solar >= lo) & (solar < hi)
+        enough = int(m.sum()) >= MIN_BIN_TRUE_POSITIVES
+        for name, values in (("along_sun_px", along), ("across_sun_px", across), ("a_px", r[:, 2]), ("b_px", r[:, 3])):
+            table[name].append(float(np.median(values[m])) if enough else 0.0)
+        table["true_positives"].append(int(m.sum()))
+    return table
 
 
 def plot_precision_recall(report: dict, path: str | Path) -> Path:

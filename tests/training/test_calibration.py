@@ -67,3 +67,57 @@ def test_stella_detect_subtracts_the_calibration(smoke_run, smoke_dataset, tmp_p
     np.testing.assert_allclose(np.array(m["x_px"]), np.array(p["x_px"]) - 0.25, atol=1e-9)
     np.testing.assert_allclose(np.array(m["y_px"]), np.array(p["y_px"]) + 0.5, atol=1e-9)
     np.testing.assert_array_equal(m["a_px"], p["a_px"])
+
+
+def test_the_solar_angle_table_recovers_a_bias_along_the_sun_and_detect_subtracts_it():
+    from training.checkpoint import ellipse_offsets
+    from training.evaluation import MIN_BIN_TRUE_POSITIVES, SOLAR_BINS_DEG, _solar_angle_table
+
+    rng = np.random.default_rng(5)
+    n = 4 * MIN_BIN_TRUE_POSITIVES
+    azimuth = rng.uniform(0.0, 2 * np.pi, n)
+    ux, uy = np.cos(azimuth), np.sin(azimuth)
+    solar = rng.choice([50.0, 80.0], n)
+    along = np.where(solar > 75.0, 0.8, 0.1)  # masks pulled towards the lit rim, more under a low Sun
+    constant = np.array([0.2, -0.1, -0.15, -0.1])
+    noise = rng.normal(0.0, 0.05, (n, 4))
+    rows = np.column_stack([constant[0] + along * ux + noise[:, 0], constant[1] + along * uy + noise[:, 1],
+                            constant[2] + np.where(solar > 75, -0.3, 0.0) + noise[:, 2], constant[3] + noise[:, 3],
+                            ux, uy, solar])
+    table = _solar_angle_table(rows, constant)
+    k50, k80 = (int(np.searchsorted(SOLAR_BINS_DEG, v, side="right")) - 1 for v in (50.0, 80.0))
+    assert table["along_sun_px"][k50] == pytest.approx(0.1, abs=0.02)
+    assert table["along_sun_px"][k80] == pytest.approx(0.8, abs=0.02)
+    assert table["across_sun_px"][k80] == pytest.approx(0.0, abs=0.02)
+    assert table["a_px"][k80] == pytest.approx(-0.3, abs=0.02)
+    assert table["true_positives"][0] == 0 and table["along_sun_px"][0] == 0.0  # no data: no correction
+    checkpoint = {"ellipse_bias": {**dict(zip(("x_px", "y_px", "a_px", "b_px"), constant)), "by_solar_angle": table}}
+    # A crater under a low Sun shining from +y (down the image): its offset is the constant plus 0.8 px along +y.
+    np.testing.assert_allclose(ellipse_offsets(checkpoint, (0.0, 1.0, 80.0)),
+                               constant + [-table["across_sun_px"][k80], table["along_sun_px"][k80], table["a_px"][k80],
+                                           table["b_px"][k80]],
+                               atol=1e-12)
+    np.testing.assert_allclose(ellipse_offsets(checkpoint, None), constant)
+    np.testing.assert_allclose(ellipse_offsets(checkpoint, (np.nan, np.nan, 80.0)), constant)
+    assert _solar_angle_table(np.column_stack([rows[:, :4], np.full((n, 3), np.nan)]), constant) is None
+
+
+def test_sun_in_images_points_at_the_sun_in_the_image():
+    import types
+
+    import pyarrow as pa
+
+    from stella.detect import sun_in_images
+
+    # Camera axes: +x right, +y down, +z boresight. Rotated 90 deg about the boresight, the Moon's
+    # +x is the camera's -y (up the image).
+    quarter = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # R_moon_from_cam
+    poses = types.SimpleNamespace(
+        image_id=np.array([4, 9, 11]), R_moon_from_cam=np.stack([np.eye(3), quarter, np.eye(3)]),
+        sun_moon=np.array([[0.6, 0.0, 0.8], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]),
+        table=pa.table({"solar_angle_deg": [30.0, 80.0, 10.0]}))
+    poses.__len__ = lambda: 3
+    sun = sun_in_images(poses)
+    np.testing.assert_allclose(sun[4], (1.0, 0.0, 30.0), atol=1e-12)
+    np.testing.assert_allclose(sun[9], (0.0, -1.0, 80.0), atol=1e-12)
+    assert np.isnan(sun[11][0]) and np.isnan(sun[11][1])  # the Sun straight along the boresight
