@@ -116,7 +116,6 @@ def test_sun_in_images_points_at_the_sun_in_the_image():
         image_id=np.array([4, 9, 11]), R_moon_from_cam=np.stack([np.eye(3), quarter, np.eye(3)]),
         sun_moon=np.array([[0.6, 0.0, 0.8], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]),
         table=pa.table({"solar_angle_deg": [30.0, 80.0, 10.0]}))
-    poses.__len__ = lambda: 3
     sun = sun_in_images(poses)
     np.testing.assert_allclose(sun[4], (1.0, 0.0, 30.0), atol=1e-12)
     np.testing.assert_allclose(sun[9], (0.0, -1.0, 80.0), atol=1e-12)
