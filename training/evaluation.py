@@ -6,6 +6,10 @@ threshold (or a given one), with one-to-one greedy matching at mask IoU > 0.5
 recall by crater-size bin; and the ellipse quality of the true positives (centre, axis and angle
 errors of the fitted ellipse against the ground-truth ellipse), since navigation consumes
 ellipses, not masks. A precision-recall plot is written beside the JSON.
+
+``train calibrate`` (:func:`calibrate_checkpoint`): the same matching on calibration images, the
+median errors of the true positives' ellipses stored in the checkpoint for ``stella detect`` to
+subtract.
 """
 
 from __future__ import annotations
