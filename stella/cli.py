@@ -105,8 +105,8 @@ def detect_command(
             raise InputError("--device cuda: no CUDA device is available here")
     sun = None
     if dataset is not None:
-        items, source = images_of_dataset(Dataset(dataset), split), str(dataset)
-        sun = sun_in_images(Dataset(dataset).poses)
+        folder = Dataset(dataset)
+        items, source, sun = images_of_dataset(folder, split), str(dataset), sun_in_images(folder.poses)
     else:
         items, source = images_of_folder(images), str(images)
     result = detect_images(checkpoint, items, out, threshold=threshold, device=device, workers=workers,

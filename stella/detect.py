@@ -106,13 +106,14 @@ def prediction_to_ellipses(prediction, bias: np.ndarray | None = None) -> tuple[
     ellipses, scores = [], []
     for prob, box, score in zip(prediction.mask_probs, prediction.boxes, prediction.scores):
         ellipse = predicted_ellipse(prob, box, prediction.image_size)
-        if ellipse is not None and bias is not None:
-            ellipse = apply_ellipse_bias(ellipse[None], bias)[0]
-        if ellipse is None or not np.isfinite(ellipse).all() or ellipse[3] < MIN_SEMI_MINOR_PX:
-            continue
-        ellipses.append(ellipse)
-        scores.append(float(score))
-    return np.array(ellipses).reshape(-1, 5), np.asarray(scores, dtype=float)
+        if ellipse is not None:
+            ellipses.append(ellipse)
+            scores.append(float(score))
+    ellipses = np.array(ellipses, dtype=float).reshape(-1, 5)
+    if bias is not None:
+        ellipses = apply_ellipse_bias(ellipses, bias)  # once per image, all craters together
+    keep = np.isfinite(ellipses).all(axis=1) & (ellipses[:, 3] >= MIN_SEMI_MINOR_PX)
+    return ellipses[keep], np.asarray(scores, dtype=float)[keep]
 
 
 _WORKER: dict = {}
@@ -194,6 +195,7 @@ def detect_images(checkpoint: str | Path, items: Sequence[tuple[int, Path]], out
     """
     from stella.io.runner import remove_chunks, run_items
     from training.checkpoint import ellipse_offsets, load_checkpoint
+    from training.inference import ELLIPSE_FIT
 
     started = time.perf_counter()
     out = Path(out)
@@ -205,8 +207,6 @@ def detect_images(checkpoint: str | Path, items: Sequence[tuple[int, Path]], out
     if not 0.0 <= threshold <= 1.0:
         raise InputError(f"--threshold, value {threshold!r}: must lie in [0, 1]")
     checkpoint_sha = sha256_file(checkpoint)
-    from training.inference import ELLIPSE_FIT
-
     sun = sun or {}
     tasks = [(int(image_id), str(path), float(threshold),
               tuple(float(v) for v in ellipse_offsets(ckpt, sun.get(int(image_id))))) for image_id, path in items]

@@ -127,11 +127,7 @@ def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: 
     ckpt = load_checkpoint(checkpoint)
     ids = pick_validation_ids(dataset, split, limit)
     poses = dataset.poses
-    sun = sun_in_images(poses)
-    solar = {}
-    if "solar_angle_deg" in poses.table.column_names:
-        values = poses.table.column("solar_angle_deg").to_numpy(zero_copy_only=False)
-        solar = {int(i): float(v) for i, v in zip(poses.image_id, values)}
+    sun = sun_in_images(poses)  # (ux, uy, solar angle deg) per image
     records = run_items([int(i) for i in ids], _evaluate_image, init=_init_evaluator,
                         init_args=(str(checkpoint), str(dataset.root), device, threads), workers=workers,
                         executor=executor, ray_address=ray_address, chunk_size=4,
@@ -140,7 +136,7 @@ def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: 
     infer_s = 0.0
     for record in records:
         accumulator.add(record["scores"], record["matched"] >= 0, record["n_gt"])
-        record["solar_angle_deg"] = solar.get(record["image_id"], float("nan"))
+        record["solar_angle_deg"] = sun.get(record["image_id"], (np.nan,) * 3)[2]
         infer_s += record["seconds"]
     if not records:
         raise InputError(f"{dataset.root}: split '{split}' has no images to evaluate")
@@ -153,7 +149,7 @@ def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: 
     n_pred = n_tp = n_gt = 0
     solar_rows = {k: [0, 0, 0, 0] for k in range(len(SOLAR_BINS_DEG) - 1)}  # images, pred, tp, gt
     size_rows = {k: [0, 0] for k in range(len(SIZE_BINS_PX) - 1)}  # gt, found
-    errors, raw_signed = [], []
+    errors, raw_rows = [], []  # raw_rows: [dx, dy, da, db, ux, uy, solar] of the uncorrected fits
     for rec in records:
         keep = rec["scores"] >= t
         tp_mask = keep & (rec["matched"] >= 0)
@@ -180,9 +176,7 @@ def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: 
         for d in np.flatnonzero(tp_mask):
             raw, gt = rec["fits"][d], rec["gt"][rec["matched"][d]]
             if np.isfinite(raw).all() and np.isfinite(gt).all():
-                raw_signed.append(raw[:4] - gt[:4])
-                if samples is not None:
-                    samples.append([*(raw[:4] - gt[:4]), *(image_sun if image_sun is not None else (np.nan,) * 3)])
+                raw_rows.append([*(raw[:4] - gt[:4]), *(image_sun if image_sun is not None else (np.nan,) * 3)])
                 fit = apply_ellipse_bias(raw[None], offsets)[0]  # as stella detect writes it
                 errors.append([math.hypot(fit[0] - gt[0], fit[1] - gt[1]), fit[2] - gt[2], fit[3] - gt[3],
                                _angle_error(fit[4], gt[4]) if gt[2] / gt[3] > 1.2 else np.nan, gt[2],
@@ -203,7 +197,9 @@ def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: 
     report["recall_by_size"] = [{"a_px": [SIZE_BINS_PX[k], SIZE_BINS_PX[k + 1]], "ground_truth": g,
                                  "recall": f / g if g else None} for k, (g, f) in size_rows.items()]
     err = np.array(errors).reshape(-1, 7)
-    raw = np.array(raw_signed).reshape(-1, 4)
+    if samples is not None:
+        samples.extend(raw_rows)
+    raw = np.array(raw_rows, dtype=float).reshape(-1, 7)[:, :4]
     if raw.shape[0]:
         # What `train calibrate` stores: the median error of the uncorrected fits.
         report["ellipse_bias_raw_px"] = {**{k: float(v) for k, v in zip(ELLIPSE_BIAS_FIELDS, np.median(raw, axis=0))},
@@ -248,8 +244,9 @@ def calibrate_checkpoint(checkpoint: str | Path, dataset_dirs: str | Path | Sequ
     at least ``MIN_BIN_TRUE_POSITIVES`` craters (others 0). ``stella detect`` subtracts the
     constant and the row of each image's solar angle (:func:`training.checkpoint.ellipse_offsets`).
     Small systematic errors matter: a quarter of a pixel on every crater moves a pose by about
-    25 m at 100 km, and no orbit fit averages it away. Use images the detector was not trained on
-    (the validation split, or separate calibration datasets), lit as the images to be navigated.
+    28 m at 100 km range (0.25 px / 887 px focal length x 100 km), and no orbit fit averages it
+    away. Use images the detector was not trained on (the validation split, or separate
+    calibration datasets), lit as the images to be navigated.
 
     Parameters
     ----------
