@@ -13,12 +13,22 @@ robustness), and the same two with the attitude held at the prior (``--hold-atti
 authors' public PnC setting). Where the pose carries a covariance (``sigma_pos_m``), the table
 also gives the RMS over poses of position error / sigma_pos_m ("calibration", 1 = honest).
 
+``--compare-priors`` runs every scene three ways (issue 14): the default (MAP), the paper's box
+fit (``(box)``, the attitude free within the box) and the attitude held at the prior, plus
+two bounds from the true matches: ``oracle (attitude known)``, the attitude held at the TRUE
+attitude (no use of the attitude prior can do better), and ``oracle (uniform posterior)``, the
+posterior mean under the box read as the uniform distribution the scenes' priors are drawn from
+(``pose.prior=uniform``: the minimum-mean-squared-error estimate given exactly this prior). It
+then prints, per noise level, the default's median over the better of box and held (issue 14's
+target: <= 0.9) and the same ratio for each bound, with paired bootstrap 90 % intervals over
+the scenes.
+
 ``--crater-density F`` keeps a seeded random fraction F of the catalogue (the index, the
 identification and the ground truth all see the thinned catalogue): F = 0.16 gives about 48 true
 craters per image, the paper's sparser scenes (issue 14), where F = 1 gives about 296.
 
     python benchmarks/bench_locate.py --scenes 200 --noise 0 0.5 1 2 4
-    python benchmarks/bench_locate.py --scenes 40 --noise 0.5 1 2 --hold-attitude --crater-density 0.16
+    python benchmarks/bench_locate.py --scenes 300 --noise 0.5 1 2 --compare-priors --crater-density 0.16
 
 Prints a table per noise level and writes ``benchmarks/results/locate.json``.
 """
@@ -114,14 +124,52 @@ def summarise(rows: list[dict]) -> dict:
     return out
 
 
+def prior_ratios(rows: list[dict], rng: np.random.Generator, resamples: int = 2000) -> dict:
+    """Median position error of a method over the better of box and held, with a paired bootstrap.
+
+    For ``core`` and ``oracle``: the default (MAP) and the known attitude (oracle only) over
+    ``min(median box, median held)``; scenes without a pose in any of the compared rows are left
+    out. The bootstrap resamples scenes (all methods together) and gives the 5 and 95 % points.
+    """
+    out = {}
+    for stage in ("core", "oracle"):
+        table: dict[str, dict[int, float]] = {}
+        for r in rows:
+            if r["ok"] and r["method"].split(" (")[0] == stage:
+                table.setdefault(r["method"], {})[r["scene"]] = r["position_error_m"]
+        names = {"default": stage, "box": f"{stage} (box)", "held": f"{stage} (attitude held)"}
+        if stage == "oracle":
+            names["known"] = "oracle (attitude known)"
+            names["uniform"] = "oracle (uniform posterior)"
+        if not all(n in table for n in names.values()):
+            continue
+        scenes = sorted(set.intersection(*(set(table[n]) for n in names.values())))
+        errors = {k: np.array([table[n][s] for s in scenes]) for k, n in names.items()}
+        picks = rng.integers(0, len(scenes), (resamples, len(scenes)))
+        for key in [k for k in names if k in ("default", "known", "uniform")]:
+            def ratio(index):
+                best = np.minimum(np.median(errors["box"][index], axis=-1), np.median(errors["held"][index], axis=-1))
+                return np.median(errors[key][index], axis=-1) / best
+            boot = ratio(picks)
+            out[f"{names[key]} / best of box and held"] = {
+                "ratio": float(ratio(np.arange(len(scenes)))), "p5": float(np.percentile(boot, 5)),
+                "p95": float(np.percentile(boot, 95)), "scenes": len(scenes)}
+    return out
+
+
+def print_ratios(ratios: dict) -> None:
+    for name, r in ratios.items():
+        print(f"  {name:<48} {r['ratio']:6.3f}   (bootstrap 90 %: {r['p5']:.3f}-{r['p95']:.3f}, {r['scenes']} scenes)")
+
+
 def print_table(noise: float, summary: dict) -> None:
     print(f"\nnoise {noise} px")
-    print(f"{'method':<22} {'pose %':>7} {'pos med m':>10} {'pos p95 m':>10} {'ang med deg':>12} "
+    print(f"{'method':<24} {'pose %':>7} {'pos med m':>10} {'pos p95 m':>10} {'ang med deg':>12} "
           f"{'surf med m':>11} {'rt med s':>9} {'rt p95 s':>9} {'err/sigma':>9}  statuses")
     for method, s in summary.items():
         def fmt(v, spec):
             return format(v, spec) if v is not None else "-"
-        print(f"{method:<22} {100 * s['fraction_with_pose']:>7.1f} {fmt(s['position_error_m']['median'], '10.1f')} "
+        print(f"{method:<24} {100 * s['fraction_with_pose']:>7.1f} {fmt(s['position_error_m']['median'], '10.1f')} "
               f"{fmt(s['position_error_m']['p95'], '10.1f')} {fmt(s['angular_error_deg']['median'], '12.5f')} "
               f"{fmt(s['surface_error_m']['median'], '11.1f')} {s['runtime_s']['median']:>9.3f} "
               f"{s['runtime_s']['p95']:>9.3f} {fmt(s.get('calibration_rms'), '9.2f')}  {s['statuses']}")
@@ -137,18 +185,27 @@ def plot_sweep(results: dict, path: Path) -> None:
     levels = sorted(results["levels"], key=float)
     noise = [float(k) for k in levels]
     fig, ax = plt.subplots(figsize=(6.0, 4.0), dpi=110)
-    styles = {"core": ("tab:blue", "-"), "oracle": ("tab:gray", "--"),
-              "core (attitude held)": ("tab:orange", "-"), "oracle (attitude held)": ("tab:brown", "--")}
+    compare = results["config"].get("compare_priors", False)
+    if compare:  # issue 14: the prior treatments and the two bounds, medians only
+        styles = {"core": ("tab:blue", "-"), "core (box)": ("tab:green", "-"),
+                  "core (attitude held)": ("tab:orange", "-"),
+                  "oracle (uniform posterior)": ("tab:purple", "--"), "oracle (attitude known)": ("tab:gray", ":")}
+    else:
+        styles = {"core": ("tab:blue", "-"), "oracle": ("tab:gray", "--"),
+                  "core (attitude held)": ("tab:orange", "-"), "oracle (attitude held)": ("tab:brown", "--")}
     for method, (colour, line) in styles.items():
         if method not in results["levels"][levels[0]]:
             continue
         med = [results["levels"][k][method]["position_error_m"]["median"] for k in levels]
         p95 = [results["levels"][k][method]["position_error_m"]["p95"] for k in levels]
         ax.plot(noise, med, line, color=colour, marker="o", label=f"{method} median")
-        ax.plot(noise, p95, line, color=colour, marker="^", alpha=0.45, label=f"{method} p95")
+        if not compare:
+            ax.plot(noise, p95, line, color=colour, marker="^", alpha=0.45, label=f"{method} p95")
     ax.set_xlabel("detection noise on x, y, a, b (px)")
     ax.set_ylabel("position error (m)")
-    ax.set_title(f"STELLA-core, {results['config']['scenes']} scenes per level")
+    density = results["config"].get("crater_density", 1.0)
+    ax.set_title(f"STELLA-core, {results['config']['scenes']} scenes per level"
+                 + (f", crater density {density:g}" if density < 1 else ""))
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
@@ -171,6 +228,8 @@ def main() -> None:
     parser.add_argument("--set", dest="overrides", action="append", default=[],
                         help="override a LocateConfig value, e.g. --set rematch_iterations=0")
     parser.add_argument("--hold-attitude", action="store_true", help="also run with the attitude held at the prior")
+    parser.add_argument("--compare-priors", action="store_true",
+                        help="also the box fit, the held attitude and the known attitude, and the ratio table")
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "locate.json")
     parser.add_argument("--plot", type=Path, default=None, help="also draw the noise sweep to this PNG")
     parser.add_argument("--plot-only", action="store_true", help="redraw --plot from an existing --out JSON")
@@ -191,26 +250,39 @@ def main() -> None:
     index = CatalogueIndex(table)
     print(f"catalogue {catalogue}: {len(index)} craters, index built in {time.perf_counter() - t0:.1f} s")
     camera = Camera.from_fov(1024, 1024, 60.0)
-    variants = [""] + ([" (attitude held)"] if args.hold_attitude else [])
+    variants = [""] + ([" (box)"] if args.compare_priors else []) + \
+        ([" (attitude held)"] if args.hold_attitude or args.compare_priors else [])
     config = load_config(LocateConfig, None, args.overrides)
+    box_config = dataclasses.replace(config, pose=dataclasses.replace(config.pose, prior="box"))
+    uniform_config = dataclasses.replace(config, pose=dataclasses.replace(config.pose, prior="uniform"))
     results = {"config": {k: v for k, v in vars(args).items() if k != "out"}, "levels": {}}
     results["config"]["catalogue"] = str(catalogue)
     for noise in args.noise:
         rng = np.random.default_rng(args.seed)
         rows: list[dict] = []
+        scene = 0
         for _ in range(args.scenes):
             off_nadir, position, R, gt_rows, gt = make_case(index, camera, rng, args.min_gt_axis_px)
             det, _, source = simulate_detections(gt, camera, DetectionNoise(noise, args.outliers, args.misses), rng)
             prior = draw_prior(position, R, 11_000.0, 0.02, rng)
-            for suffix in variants:
-                p = prior if not suffix else dataclasses.replace(prior, sigma_att_deg=0.0)
-                est = locate_image(det, p, index, camera, config)
-                real = source >= 0
-                craters = index.craters.subset(gt_rows[source[real]])
+            real = source >= 0
+            craters = index.craters.subset(gt_rows[source[real]])
+            bounds = [" (attitude known)", " (uniform posterior)"] if args.compare_priors else []
+            for suffix in variants + bounds:
+                if suffix == " (attitude known)":
+                    p = dataclasses.replace(prior, R_moon_from_cam=R, sigma_att_deg=0.0)
+                else:
+                    p = prior if suffix != " (attitude held)" else dataclasses.replace(prior, sigma_att_deg=0.0)
+                c = {" (box)": box_config, " (uniform posterior)": uniform_config}.get(suffix, config)
                 t = time.perf_counter()
-                oracle = estimate_pose(det[real], craters, p, camera, config=config.pose)
+                oracle = estimate_pose(det[real], craters, p, camera, config=c.pose)
                 oracle = dataclasses.replace(oracle, runtime_s=time.perf_counter() - t)
-                for method, e in ((f"core{suffix}", est), (f"core-6{suffix}", est), (f"oracle{suffix}", oracle)):
+                if suffix in bounds:
+                    pairs = ((f"oracle{suffix}", oracle),)
+                else:
+                    est = locate_image(det, p, index, camera, c)
+                    pairs = ((f"core{suffix}", est), (f"core-6{suffix}", est), (f"oracle{suffix}", oracle))
+                for method, e in pairs:
                     keep = e.ok and (not method.startswith("core-6") or e.n_inliers >= 6)
                     row = {"method": method, "ok": bool(keep), "status": e.status if (e.ok is False or keep)
                            else "few-inliers", "runtime_s": e.runtime_s, "off_nadir_deg": off_nadir,
@@ -221,14 +293,20 @@ def main() -> None:
                         row["angular_error_deg"] = float(np.degrees(angular_error_rad(e.R_moon_from_cam, R)))
                         row["surface_error_m"] = float(surface_error_m(e.position_moon, e.R_moon_from_cam, position, R))
                         row["sigma_pos_m"] = float(getattr(e, "sigma_pos_m", np.nan))
+                    row["scene"] = scene
                     rows.append(row)
+            scene += 1
         summary = summarise(rows)
+        if args.compare_priors:
+            summary["prior_ratios"] = prior_ratios(rows, np.random.default_rng(args.seed))
         summary["detections_per_image"] = {"median": float(np.median([r["n_detections"] for r in rows]))}
         summary["true_craters_per_image"] = {"median": float(np.median([r["n_truth"] for r in rows]))}
         print_table(noise, {k: v for k, v in summary.items() if k not in ("detections_per_image",
-                                                                        "true_craters_per_image")})
+                                                                        "true_craters_per_image", "prior_ratios")})
         print(f"median detections per image: {summary['detections_per_image']['median']:.0f}, "
               f"true craters per image: {summary['true_craters_per_image']['median']:.0f}")
+        if args.compare_priors:
+            print_ratios(summary["prior_ratios"])
         results["levels"][str(noise)] = summary
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2) + "\n")

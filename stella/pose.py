@@ -16,6 +16,10 @@ detection noise per ellipse parameter, estimated from each image's own residuals
 MAD of the inlier x, y, a, b residuals) after every IRLS step: fit, estimate the scale, refit.
 The first step is the plain data fit (no scale known yet). The box stays a hard limit.
 ``prior = "box"`` is the paper's fit (the box only, flat inside) and reproduces its figures.
+``prior = "uniform"`` reads the box as the uniform distribution it states and returns the posterior
+mean (the minimum-mean-squared-error pose) and covariance of the box fit's Laplace approximation
+truncated to the box (see :func:`_uniform_posterior`); it is the exact Bayes estimate where priors
+really are drawn uniformly, as in the paper's simulations, and the benchmark's bound for issue 14.
 Every pose carries a covariance (6, 6): the inverse of the Gauss-Newton information at the
 solution, ``J^T W J / (w_bar sigma^2)`` (Tukey weights ``W``, normalised by their mean over the
 inliers so that ordinary inliers count fully) plus the prior's ``diag(1 / s^2)``.
@@ -61,7 +65,8 @@ class PoseConfig:
     gauss_newton_steps: int = 5
     min_matches: int = 3          # fewer identified craters: status pnc-failed
     fd_step: float = 1e-4         # central-difference step in the unit-box parameters
-    prior: str = "map"            # "map": prior as weighted evidence inside the box; "box": the paper's box only
+    prior: str = "map"            # "map": prior as weighted evidence inside the box; "box": the paper's box only;
+    #                               "uniform": posterior mean under the box as a uniform prior
     prior_att_sigma_factor: float = 1.0 / np.sqrt(3.0)  # prior std per rotation-vector component / sigma_att_deg
     prior_pos_sigma_factor: float = 1.0 / np.sqrt(3.0)  # prior std per position component / sigma_pos_m
     sigma_px: float | None = None  # detection noise per ellipse parameter; None: estimated from each image
@@ -72,8 +77,8 @@ class PoseConfig:
 
         if self.tukey_c <= 0:
             raise ConfigError(f"field 'pose.tukey_c', value {self.tukey_c!r} must be positive")
-        if self.prior not in ("map", "box"):
-            raise ConfigError(f"field 'pose.prior', value {self.prior!r} is not one of 'map', 'box'")
+        if self.prior not in ("map", "box", "uniform"):
+            raise ConfigError(f"field 'pose.prior', value {self.prior!r} is not one of 'map', 'box', 'uniform'")
         for name in ("prior_att_sigma_factor", "prior_pos_sigma_factor", "min_sigma_px"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"field 'pose.{name}', value {getattr(self, name)!r} must be positive")
@@ -167,7 +172,7 @@ def _residuals_and_jacobian(x: np.ndarray, detections: np.ndarray, craters: _Mat
 
 def _prior_precision(prior: PosePrior, config: PoseConfig) -> np.ndarray:
     """(6,) prior precision ``1 / s^2`` of the unit-box parameters (0 for the paper's box fit)."""
-    if config.prior == "box":
+    if config.prior in ("box", "uniform"):
         return np.zeros(6)
     return np.concatenate([np.full(3, config.prior_att_sigma_factor ** -2.0),
                            np.full(3, config.prior_pos_sigma_factor ** -2.0)])
@@ -336,10 +341,87 @@ def estimate_pose(detections: np.ndarray, craters: CraterSet, prior: PosePrior, 
     if config.sigma_px is None:
         sigma = max(residual_scale_px(res, final_weights > 0, n_free), config.min_sigma_px)
     covariance = pose_covariance(x, final_weights, sigma, detections, craters, prior, camera, config)
+    if config.prior == "uniform":
+        x, covariance = _uniform_posterior(x, final_weights, sigma, detections, craters, prior, camera, config)
     R = prior.R_moon_from_cam @ axis_angle_to_matrix(x[:3] * np.radians(prior.sigma_att_deg))
     r = prior.position_moon + x[3:] * prior.sigma_pos_m
     return PoseEstimate("ok", r, R, n_matches=n, n_inliers=int(np.sum(f <= c)), residuals=f,
                         covariance=covariance, sigma_px=float(sigma))
+
+
+def _uniform_posterior(x: np.ndarray, weights: np.ndarray, sigma: float, detections: np.ndarray,
+                       craters: _MatchedCraters, prior: PosePrior, camera: Camera, config: PoseConfig,
+                       draws: int = 16384, min_effective: float = 64.0) -> tuple[np.ndarray, np.ndarray]:
+    """Posterior mean and covariance of the pose under the box read as a uniform prior.
+
+    The image term is its Laplace approximation at the box fit ``x``: a Gaussian ``N(mu, H^-1)``
+    with ``H = J^T W J / (w_bar sigma^2)`` and ``mu`` one unbounded Gauss-Newton step from ``x``.
+    The posterior is that Gaussian truncated to the unit box. Its mean and covariance come from
+    seeded (deterministic) Monte Carlo, whichever of two samplers has the larger effective sample
+    size:
+
+    * draws of the Gaussian kept where they fall inside the box (good when the image is sharper
+      than the box);
+    * attitudes drawn uniformly in the box, weighted by the image's marginal likelihood of the
+      attitude, each with a position drawn from the Gaussian given that attitude and kept where it
+      falls inside the box (good when the box is sharper than the image).
+
+    Where neither reaches ``min_effective`` draws (the image insists on a pose far outside the
+    box), the box fit and its Laplace covariance stand.
+    """
+    free = _free_parameters(prior)
+    laplace = pose_covariance(x, weights, sigma, detections, craters, prior, camera, config)
+    r, J = _residuals_and_jacobian(x, detections, craters, prior, camera, config.fd_step)
+    inlier = weights > 0
+    w5 = np.repeat(weights / (weights[inlier].mean() if inlier.any() else 1.0), 5)
+    H = ((J.T * w5) @ J / sigma ** 2)[np.ix_(free, free)]
+    g = (J.T @ (w5 * r) / sigma ** 2)[free]
+    try:
+        cov = np.linalg.inv(H)
+        L = np.linalg.cholesky(cov)
+    except np.linalg.LinAlgError:
+        return x, laplace
+    mu = x[free] - cov @ g
+    rng = np.random.default_rng(0)
+    candidates = []
+    # Sampler 1: the Gaussian, truncated by rejection.
+    gauss = mu + rng.standard_normal((draws, mu.size)) @ L.T
+    candidates.append((gauss, np.all(np.abs(gauss) <= 1.0, axis=1).astype(float)))
+    # Sampler 2: uniform attitudes weighted by their marginal likelihood, positions given them.
+    att = np.flatnonzero(free[:3])
+    pos = np.arange(att.size, mu.size)
+    if att.size:
+        c_aa = cov[np.ix_(att, att)]
+        gain = cov[np.ix_(pos, att)] @ np.linalg.inv(c_aa)
+        c_cond = cov[np.ix_(pos, pos)] - gain @ cov[np.ix_(att, pos)]
+        c_cond = 0.5 * (c_cond + c_cond.T)
+        omega = rng.uniform(-1.0, 1.0, (draws, att.size))
+        d = omega - mu[att]
+        log_w = -0.5 * np.einsum("ij,jk,ik->i", d, np.linalg.inv(c_aa), d)
+        sample = np.empty((draws, mu.size))
+        sample[:, att] = omega
+        if pos.size:
+            cond_l = np.linalg.cholesky(c_cond)  # a block of the SPD inverse's Schur complement: SPD
+            sample[:, pos] = mu[pos] + d @ gain.T + rng.standard_normal((draws, pos.size)) @ cond_l.T
+        w = np.exp(log_w - log_w.max()) * np.all(np.abs(sample[:, pos]) <= 1.0, axis=1)
+        candidates.append((sample, w))
+    best, best_ess = None, 0.0
+    for sample, w in candidates:
+        ess = w.sum() ** 2 / max(float(np.sum(w * w)), 1e-300)
+        if ess > best_ess:
+            best, best_ess = (sample, w), ess
+    if best is None or best_ess < min_effective:
+        return x, laplace
+    sample, w = best
+    w = w / w.sum()
+    mean_free = w @ sample
+    centred = sample - mean_free
+    mean = x.copy()
+    mean[free] = mean_free
+    posterior = np.zeros((6, 6))
+    posterior[np.ix_(free, free)] = (centred * w[:, None]).T @ centred
+    scale = np.repeat([np.radians(prior.sigma_att_deg), prior.sigma_pos_m], 3)
+    return mean, posterior * np.outer(scale, scale)
 
 
 def _ridge(precision: np.ndarray, sigma: float | None, weights: np.ndarray) -> np.ndarray:

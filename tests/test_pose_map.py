@@ -181,3 +181,31 @@ def test_od_with_equal_fix_sigmas_is_the_unweighted_fit_and_mixed_noise_gains_fr
     assert rms["weighted"] < 0.6 * rms["plain"]
     assert weighted.fix_sigma_m[sigma == 1000.0].mean() == pytest.approx(10.0 * weighted.fix_sigma_m[sigma == 100.0].mean())
     assert not weighted.fix_is_outlier.any()
+
+
+def test_uniform_prior_wider_than_the_image_keeps_the_box_fit():
+    # 60 craters at 0.3 px pin the pose far inside a 0.5 deg box: truncation removes nothing,
+    # so the posterior mean is the fit (to Monte Carlo error) and its spread the Laplace covariance.
+    scene, craters = scene_and_craters(12, n=60)
+    prior = draw_prior(scene.position_moon, scene.R_moon_from_cam, 11e3, 0.5, np.random.default_rng(12))
+    det = noisy(scene, 0.3, 12)
+    box = estimate_pose(det, craters, prior, scene.camera, config=PoseConfig(prior="box"))
+    uniform = estimate_pose(det, craters, prior, scene.camera, config=PoseConfig(prior="uniform"))
+    assert np.linalg.norm(uniform.position_moon - box.position_moon) < 0.1 * box.sigma_pos_m
+    assert uniform.sigma_pos_m == pytest.approx(box.sigma_pos_m, rel=0.1)
+
+
+def test_uniform_prior_narrower_than_the_image_gives_the_box_centre_and_its_spread():
+    # A 2e-4 deg box is far inside what 25 craters at 1 px can resolve: the posterior is the
+    # uniform box itself, mean at the prior attitude, variance h^2 / 3 per component.
+    scene, craters = scene_and_craters(13, n=25)
+    h_deg = 2e-4
+    prior = draw_prior(scene.position_moon, scene.R_moon_from_cam, 11e3, h_deg, np.random.default_rng(13))
+    det = noisy(scene, 1.0, 13)
+    uniform = estimate_pose(det, craters, prior, scene.camera, config=PoseConfig(prior="uniform"))
+    box = estimate_pose(det, craters, prior, scene.camera, config=PoseConfig(prior="box"))
+    h = np.radians(h_deg)
+    assert np.diag(uniform.covariance[:3, :3]) == pytest.approx(np.full(3, h * h / 3.0), rel=0.15)
+    assert angular_error_rad(uniform.R_moon_from_cam, prior.R_moon_from_cam) < 0.2 * h
+    # ... where the box fit itself sits far off the centre (so the assertion above can fail).
+    assert angular_error_rad(box.R_moon_from_cam, prior.R_moon_from_cam) > 0.5 * h
