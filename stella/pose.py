@@ -364,10 +364,12 @@ def _uniform_posterior(x: np.ndarray, weights: np.ndarray, sigma: float, detecti
       than the box);
     * attitudes drawn uniformly in the box, weighted by the image's marginal likelihood of the
       attitude, each with a position drawn from the Gaussian given that attitude and kept where it
-      falls inside the box (good when the box is sharper than the image).
+      falls inside the box (good when the attitude box is sharper than the image);
+    * poses drawn uniformly in the whole box, weighted by the image's likelihood (good when the
+      box is sharper than the image in every parameter).
 
-    Where neither reaches ``min_effective`` draws (the image insists on a pose far outside the
-    box), the box fit and its Laplace covariance stand.
+    Where none reaches ``min_effective`` draws (the image insists on a pose far outside the box),
+    the box fit and its Laplace covariance stand.
     """
     free = _free_parameters(prior)
     laplace = pose_covariance(x, weights, sigma, detections, craters, prior, camera, config)
@@ -405,6 +407,12 @@ def _uniform_posterior(x: np.ndarray, weights: np.ndarray, sigma: float, detecti
             sample[:, pos] = mu[pos] + d @ gain.T + rng.standard_normal((draws, pos.size)) @ cond_l.T
         w = np.exp(log_w - log_w.max()) * np.all(np.abs(sample[:, pos]) <= 1.0, axis=1)
         candidates.append((sample, w))
+    # Sampler 3: the whole box uniformly, weighted by the image's likelihood (a box sharper than
+    # the image in every parameter, e.g. a tight position prior).
+    flat = rng.uniform(-1.0, 1.0, (draws, mu.size))
+    d = flat - mu
+    log_w = -0.5 * np.einsum("ij,jk,ik->i", d, H, d)
+    candidates.append((flat, np.exp(log_w - log_w.max())))
     best, best_ess = None, 0.0
     for sample, w in candidates:
         ess = w.sum() ** 2 / max(float(np.sum(w * w)), 1e-300)

@@ -209,3 +209,13 @@ def test_uniform_prior_narrower_than_the_image_gives_the_box_centre_and_its_spre
     assert angular_error_rad(uniform.R_moon_from_cam, prior.R_moon_from_cam) < 0.2 * h
     # ... where the box fit itself sits far off the centre (so the assertion above can fail).
     assert angular_error_rad(box.R_moon_from_cam, prior.R_moon_from_cam) > 0.5 * h
+
+
+def test_uniform_prior_tighter_than_the_image_in_position_too_is_the_box():
+    # A 5 m position box and a 2e-4 deg attitude box, both far inside what 30 craters at 1 px
+    # resolve: the posterior is the whole box, so sigma_pos_m is its uniform spread, sqrt(3 h^2 / 3) = h.
+    scene, craters = scene_and_craters(3, n=30)
+    prior = draw_prior(scene.position_moon, scene.R_moon_from_cam, 5.0, 2e-4, np.random.default_rng(3))
+    est = estimate_pose(noisy(scene, 1.0, 3), craters, prior, scene.camera, config=PoseConfig(prior="uniform"))
+    assert est.sigma_pos_m == pytest.approx(5.0, rel=0.1)
+    assert np.linalg.norm(est.position_moon - prior.position_moon) < 0.2 * 5.0
