@@ -194,10 +194,40 @@ def detect_images(checkpoint: str | Path, items: Sequence[tuple[int, Path]], out
     DetectResult : counts, the threshold used and the mean inference time per image.
     """
     from stella.io.runner import remove_chunks, run_items
+
+    started = time.perf_counter()
+    plan = plan_detection(checkpoint, items, out, threshold, device, sun)
+    results = run_items(plan.tasks, _detect_task, init=_init_detector, init_args=(str(checkpoint), device, threads),
+                        workers=workers, executor=executor, ray_address=ray_address, chunk_size=CHUNK_IMAGES,
+                        chunk_dir=plan.chunk_dir, key=plan.key, progress="detect" if progress else None, unit="image")
+    result = write_detections(plan, results, threads=threads, source=source, executor=executor, workers=workers,
+                              started=started)
+    remove_chunks(plan.chunk_dir)
+    return result
+
+
+@dataclass(frozen=True)
+class DetectionPlan:
+    """What a detection run does: its tasks, its resume key and where it writes."""
+
+    checkpoint: Path
+    ckpt: dict
+    items: list            # [(image_id, path), ...]
+    out: Path
+    threshold: float
+    device: str
+    tasks: list            # [(image_id, path, threshold, calibration offsets), ...]
+    key: dict              # resume key of the part files
+    chunk_dir: Path        # the part files, beside ``out``
+
+
+def plan_detection(checkpoint: str | Path, items: Sequence[tuple[int, Path]], out: str | Path,
+                   threshold: float | None = None, device: str = "cpu",
+                   sun: dict[int, tuple[float, float, float]] | None = None) -> DetectionPlan:
+    """Check the inputs of a detection run and lay out its tasks (see :func:`detect_images`)."""
     from training.checkpoint import ellipse_offsets, load_checkpoint
     from training.inference import ELLIPSE_FIT
 
-    started = time.perf_counter()
     out = Path(out)
     if out.exists() and out.is_dir():
         raise InputError(f"{out}: is a folder; --out names the detections file")
@@ -206,35 +236,39 @@ def detect_images(checkpoint: str | Path, items: Sequence[tuple[int, Path]], out
         threshold = float(ckpt.get("threshold", 0.5))
     if not 0.0 <= threshold <= 1.0:
         raise InputError(f"--threshold, value {threshold!r}: must lie in [0, 1]")
-    checkpoint_sha = sha256_file(checkpoint)
     sun = sun or {}
     tasks = [(int(image_id), str(path), float(threshold),
               tuple(float(v) for v in ellipse_offsets(ckpt, sun.get(int(image_id))))) for image_id, path in items]
     offsets_sha = hashlib.sha256(repr([task[3] for task in tasks]).encode()).hexdigest()
-    key = {"checkpoint": checkpoint_sha, "threshold": threshold, "images": _images_key(items), "device": device,
-           "ellipse_fit": ELLIPSE_FIT, "ellipse_offsets": offsets_sha}
-    chunk_dir = out.with_name(f".{out.name}.parts")
-    results = run_items(tasks, _detect_task, init=_init_detector, init_args=(str(checkpoint), device, threads),
-                        workers=workers, executor=executor, ray_address=ray_address, chunk_size=CHUNK_IMAGES,
-                        chunk_dir=chunk_dir, key=key, progress="detect" if progress else None, unit="image")
+    key = {"checkpoint": sha256_file(checkpoint), "threshold": threshold, "images": _images_key(items),
+           "device": device, "ellipse_fit": ELLIPSE_FIT, "ellipse_offsets": offsets_sha}
+    return DetectionPlan(Path(checkpoint), ckpt, list(items), out, float(threshold), device, tasks, key,
+                         out.with_name(f".{out.name}.parts"))
+
+
+def write_detections(plan: DetectionPlan, results: Sequence[tuple[int, np.ndarray, np.ndarray, float]],
+                     threads: int | None, source: str | None, executor: str, workers: int,
+                     started: float) -> DetectResult:
+    """Write the detections table of a run and its manifest (atomically); the run's counts."""
     table = detections_table(results)
-    atomic_write_table(out, table)
+    atomic_write_table(plan.out, table)
     seconds = [r[3] for r in results]
     per_image = float(np.mean(seconds)) if seconds else float("nan")
+    from training.inference import ELLIPSE_FIT
+
     manifest = build_manifest(
-        "stella detect", config={"threshold": threshold, "device": device, "threads": threads,
+        "stella detect", config={"threshold": plan.threshold, "device": plan.device, "threads": threads,
                                  "min_semi_minor_px": MIN_SEMI_MINOR_PX, "ellipse_fit": ELLIPSE_FIT},
-        inputs={"checkpoint": checkpoint},
-        counts={"images": len(items), "detections": table.num_rows},
-        source=source, executor=executor, workers=workers, checkpoint_epoch=ckpt.get("epoch"),
-        ellipse_calibration=ckpt.get("ellipse_bias"),
-        checkpoint_metrics=(ckpt.get("metrics") or {}).get("val"),
-        images={str(image_id): str(path) for image_id, path in items},
+        inputs={"checkpoint": plan.checkpoint},
+        counts={"images": len(plan.items), "detections": table.num_rows},
+        source=source, executor=executor, workers=workers, checkpoint_epoch=plan.ckpt.get("epoch"),
+        ellipse_calibration=plan.ckpt.get("ellipse_bias"),
+        checkpoint_metrics=(plan.ckpt.get("metrics") or {}).get("val"),
+        images={str(image_id): str(path) for image_id, path in plan.items},
         seconds_per_image=per_image, runtime_s=time.perf_counter() - started)
-    atomic_write_json(out.with_name(out.stem + ".manifest.json"), manifest)
-    remove_chunks(chunk_dir)
-    return DetectResult(out=out, n_images=len(items), n_detections=table.num_rows, threshold=threshold,
-                        seconds_per_image=per_image)
+    atomic_write_json(plan.out.with_name(plan.out.stem + ".manifest.json"), manifest)
+    return DetectResult(out=plan.out, n_images=len(plan.items), n_detections=table.num_rows,
+                        threshold=plan.threshold, seconds_per_image=per_image)
 
 
 def read_detection_counts(path: str | Path) -> dict[int, int]:

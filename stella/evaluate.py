@@ -5,7 +5,8 @@ Stages, each writing into the run folder with its manifest (CONVENTIONS.md):
 1. ``dataset`` (only with ``orbit_days``): the first days of the CRESENT-365 orbit, rendered with
    ground truth (checkpoint detector) or ground truth only (simulated detector);
 2. ``detect``: the checkpoint's Mask R-CNN -> ellipses (``detections.parquet``) and its CDA
-   metrics (``cda_metrics.json``, the paper's Table 3), or the paper's geometry-only setting:
+   metrics (``cda_metrics.json``, the paper's Table 3), both from one network run per image
+   (resumable part files), or the paper's geometry-only setting:
    ground truth with noise, spurious and missed detections;
 3. ``priors``: the true poses perturbed within 11 km / 0.02 deg (``priors.parquet``);
 4. ``locate``: STELLA-core, with ``core-X`` rows for every X of ``min_inliers``;
@@ -290,7 +291,7 @@ def evaluate(run_dir: str | Path, detector: str, config: EvaluateConfig, dataset
                 dataset.root, detections, noise, config.simulated.seed), echo):
             ran.append("detect")
     else:
-        from stella.detect import detect_images, images_of_dataset, sun_in_images
+        from stella.detect import images_of_dataset
         from training.inference import ELLIPSE_FIT
 
         items = images_of_dataset(dataset)
@@ -304,16 +305,16 @@ def evaluate(run_dir: str | Path, detector: str, config: EvaluateConfig, dataset
         def work() -> None:
             from training.evaluation import evaluate_checkpoint
 
-            result = detect_images(checkpoint, items, detections, threshold=config.detector_threshold, device=device,
-                                   sun=sun_in_images(dataset.poses),
-                                   workers=workers, executor=executor, ray_address=ray_address, progress=progress,
-                                   source=str(dataset.root))
-            if result.n_detections == 0:
-                raise InputError(f"{checkpoint}: the detector found no crater in {result.n_images} images of "
-                                 f"{dataset.root} at threshold {result.threshold:.2f}")
-            evaluate_checkpoint(checkpoint, dataset.root, split="all", out=cda_metrics,
-                                threshold=result.threshold, device=device, progress=progress, workers=workers,
-                                executor=executor, ray_address=ray_address)
+            # One network run per image gives both the detections (as `stella detect` writes them)
+            # and the detector's metrics against the annotations.
+            report = evaluate_checkpoint(checkpoint, dataset.root, split="all", out=cda_metrics,
+                                         threshold=config.detector_threshold, device=device, progress=progress,
+                                         workers=workers, executor=executor, ray_address=ray_address,
+                                         detections_out=detections, source=str(dataset.root))
+            found = report["detect"]
+            if found["detections"] == 0:
+                raise InputError(f"{checkpoint}: the detector found no crater in {found['images']} images of "
+                                 f"{dataset.root} at threshold {found['threshold']:.2f}")
 
         if log.run("detect", key, [detections, cda_metrics], work, echo):
             ran.append("detect")

@@ -226,3 +226,56 @@ def test_an_unwritable_out_is_refused_before_any_work(command, smoke, tmp_path, 
     code, _, err = _run(app, argv, capsys)
     assert code == 2 and err.count("error:") == 1 and "is a file, not a folder" in err, err
     assert blocker.read_text() == "x"
+
+
+def test_one_network_run_gives_the_detect_table_and_the_same_metrics(smoke, tmp_path):
+    # stella evaluate runs the detector once per image for both its detections and its Table 3.
+    import pyarrow.parquet as pq
+
+    from stella.detect import detect_images, images_of_dataset, sun_in_images
+    from stella.io.dataset import Dataset
+    from training.evaluation import evaluate_checkpoint
+
+    dataset, checkpoint = smoke
+    ds = Dataset(dataset)
+    alone = detect_images(checkpoint, images_of_dataset(ds), tmp_path / "alone.parquet", sun=sun_in_images(ds.poses),
+                          progress=False)
+    metrics = evaluate_checkpoint(checkpoint, dataset, split="all", threshold=alone.threshold, progress=False)
+    both = evaluate_checkpoint(checkpoint, dataset, split="all", progress=False,
+                               detections_out=tmp_path / "both.parquet")
+    assert alone.n_detections > 0
+    assert pq.read_table(tmp_path / "both.parquet").equals(pq.read_table(tmp_path / "alone.parquet"))
+    assert both["detect"]["detections"] == alone.n_detections and both["detect"]["threshold"] == alone.threshold
+    for key in ("table3", "sweep", "by_solar_angle", "recall_by_size", "ellipse_quality", "threshold"):
+        assert both[key] == metrics[key], key
+    manifest = json.loads((tmp_path / "both.manifest.json").read_text())
+    assert manifest["counts"] == {"images": 12, "detections": alone.n_detections}
+    assert not (tmp_path / ".both.parquet.parts").exists()  # part files removed once written
+
+
+def test_the_one_pass_detection_resumes_from_its_part_files(smoke, tmp_path, monkeypatch):
+    import pyarrow.parquet as pq
+
+    import stella.detect
+    import training.evaluation as evaluation
+
+    dataset, checkpoint = smoke
+    straight = tmp_path / "straight.parquet"
+    evaluation.evaluate_checkpoint(checkpoint, dataset, split="all", progress=False, detections_out=straight)
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    out = tmp_path / "killed.parquet"
+    monkeypatch.setattr(stella.detect, "write_detections", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        evaluation.evaluate_checkpoint(checkpoint, dataset, split="all", progress=False, detections_out=out)
+    monkeypatch.undo()
+    assert not out.exists() and list((tmp_path / ".killed.parquet.parts").glob("chunk-*.pkl"))
+
+    def no_network(*args, **kwargs):
+        raise AssertionError("a finished image was run again")
+
+    monkeypatch.setattr(evaluation, "_evaluate_and_detect_image", no_network)
+    evaluation.evaluate_checkpoint(checkpoint, dataset, split="all", progress=False, detections_out=out)
+    assert pq.read_table(out).equals(pq.read_table(straight))

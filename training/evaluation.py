@@ -72,6 +72,23 @@ def _init_evaluator(checkpoint: str, dataset_dir: str, device: str, threads: int
 
 def _evaluate_image(image_id: int) -> dict:
     """Runner ``task``: predictions of one image matched to its ground truth (all scores >= 0.05)."""
+    return _evaluate_prediction(image_id)[0]
+
+
+def _evaluate_and_detect_image(task: tuple[int, str, float, tuple]) -> tuple[dict, tuple]:
+    """Runner ``task`` of :func:`evaluate_checkpoint` with ``detections_out``: one network run gives
+    both the evaluation record and the image's detections as ``stella detect`` writes them
+    (``task`` is a :func:`stella.detect.plan_detection` task)."""
+    from stella.detect import prediction_to_ellipses
+
+    image_id, _, threshold, offsets = task
+    record, prediction = _evaluate_prediction(int(image_id))
+    ellipses, scores = prediction_to_ellipses(prediction.above(threshold), np.asarray(offsets, dtype=float))
+    return record, (int(image_id), ellipses, scores, record["seconds"])
+
+
+def _evaluate_prediction(image_id: int):
+    """The evaluation record of one image and the network's prediction it came from."""
     from training.data import ground_truth_rles, load_image
 
     dataset = _WORKER["dataset"]
@@ -94,14 +111,15 @@ def _evaluate_image(image_id: int) -> dict:
         if fit is not None:
             fits[d] = fit
     return {"image_id": int(image_id), "scores": prediction.scores, "matched": matched, "gt": gt_ell,
-            "fits": fits, "n_gt": len(rles), "seconds": seconds}
+            "fits": fits, "n_gt": len(rles), "seconds": seconds}, prediction
 
 
 def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: str = "test",
                         out: str | Path | None = None, threshold: float | None = None, limit: int | None = None,
                         device: str = "cpu", progress: bool = True, thresholds=DEFAULT_THRESHOLDS,
                         workers: int = 1, executor: str = "process", ray_address: str | None = None,
-                        threads: int | None = 1, samples: list | None = None) -> dict:
+                        threads: int | None = 1, samples: list | None = None,
+                        detections_out: str | Path | None = None, source: str | None = None) -> dict:
     """Evaluate a detector checkpoint on a dataset split; returns (and writes) the report dict.
 
     Parameters
@@ -115,6 +133,11 @@ def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: 
     samples : if a list, it is extended with one row per true positive at the threshold,
         ``[dx, dy, da, db, ux, uy, solar_deg]``: the uncorrected fit's errors (px) and its image's
         Sun (:func:`stella.detect.sun_in_images`), what :func:`calibrate_checkpoint` fits.
+    detections_out : if given, the same network runs also write this detections table, equal to
+        what ``stella detect`` writes for these images at ``threshold`` (None: the checkpoint's),
+        with its manifest; the run is then resumable (part files beside it, keyed by the
+        detection settings and the annotations). ``report["detect"]`` holds its counts.
+    source : recorded in the detections manifest.
     """
     from stella.detect import sun_in_images
     from stella.io.runner import run_items
@@ -128,10 +151,28 @@ def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: 
     ids = pick_validation_ids(dataset, split, limit)
     poses = dataset.poses
     sun = sun_in_images(poses)  # (ux, uy, solar angle deg) per image
-    records = run_items([int(i) for i in ids], _evaluate_image, init=_init_evaluator,
-                        init_args=(str(checkpoint), str(dataset.root), device, threads), workers=workers,
-                        executor=executor, ray_address=ray_address, chunk_size=4,
-                        progress="evaluate" if progress else None, unit="image")
+    init_args = (str(checkpoint), str(dataset.root), device, threads)
+    plan = None
+    if detections_out is None:
+        records = run_items([int(i) for i in ids], _evaluate_image, init=_init_evaluator, init_args=init_args,
+                            workers=workers, executor=executor, ray_address=ray_address, chunk_size=4,
+                            progress="evaluate" if progress else None, unit="image")
+    else:
+        from stella.detect import CHUNK_IMAGES, plan_detection
+        from stella.io import sha256_file
+
+        items = [(int(i), dataset.image_path(int(i))) for i in ids]
+        missing = [path for _, path in items if not path.is_file()]
+        if missing:
+            raise InputError(f"{missing[0]}: image not found ({len(missing)} of {len(items)} images of "
+                             f"{dataset.root} are missing; render them with datagen render)")
+        plan = plan_detection(checkpoint, items, detections_out, threshold, device, sun)
+        key = {**plan.key, "evaluate": sha256_file(dataset.annotations_path)}
+        both = run_items(plan.tasks, _evaluate_and_detect_image, init=_init_evaluator, init_args=init_args,
+                         workers=workers, executor=executor, ray_address=ray_address, chunk_size=CHUNK_IMAGES,
+                         chunk_dir=plan.chunk_dir, key=key, progress="detect" if progress else None, unit="image")
+        records = [record for record, _ in both]
+        threshold = plan.threshold
     accumulator = SweepAccumulator(np.asarray(thresholds, dtype=float))
     infer_s = 0.0
     for record in records:
@@ -227,6 +268,15 @@ def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: 
                                             counts={"images": n})
         atomic_write_json(out, report)
         plot_precision_recall(report, out.with_suffix(".pr.png"))
+    if plan is not None:
+        from stella.detect import write_detections
+        from stella.io.runner import remove_chunks
+
+        result = write_detections(plan, [detection for _, detection in both], threads=threads, source=source,
+                                  executor=executor, workers=workers, started=started)
+        report["detect"] = {"out": str(result.out), "images": result.n_images, "detections": result.n_detections,
+                            "threshold": result.threshold, "seconds_per_image": result.seconds_per_image}
+        remove_chunks(plan.chunk_dir)
     return report
 
 
