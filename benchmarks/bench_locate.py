@@ -11,16 +11,17 @@ Rows: ``core`` (the pipeline), ``core-6`` (safeguard), ``oracle`` (PnC from the 
 the true correspondences and the same pose settings: the floor for identification and
 robustness), and the same two with the attitude held at the prior (``--hold-attitude`` rows, the
 authors' public PnC setting). Where the pose carries a covariance (``sigma_pos_m``), the table
-also gives the RMS over poses of position error / sigma_pos_m ("calibration", 1 = honest).
+also gives the RMS over poses of position error / sigma_pos_m ("calibration", 1 = honest), and
+it prints how many of the core's matches per posed image pair a detection with the wrong crater.
 
 ``--compare-priors`` runs every scene three ways (issue 14): the default (MAP), the paper's box
 fit (``(box)``, the attitude free within the box) and the attitude held at the prior, plus
-two bounds from the true matches: ``oracle (attitude known)``, the attitude held at the TRUE
+two references from the true matches: ``oracle (attitude known)``, the attitude held at the TRUE
 attitude (no use of the attitude prior can do better), and ``oracle (uniform posterior)``, the
 posterior mean under the box read as the uniform distribution the scenes' priors are drawn from
 (``pose.prior=uniform``: the minimum-mean-squared-error estimate given exactly this prior). It
 then prints, per noise level, the default's median over the better of box and held (issue 14's
-target: <= 0.9) and the same ratio for each bound, with paired bootstrap 90 % intervals over
+target: <= 0.9) and the same ratio for each reference, with paired bootstrap 90 % intervals over
 the scenes.
 
 ``--crater-density F`` keeps a seeded random fraction F of the catalogue (the index, the
@@ -120,6 +121,9 @@ def summarise(rows: list[dict]) -> dict:
                                                                   for r in ok]))))
                                 if ok and all(np.isfinite(r.get("sigma_pos_m", np.nan)) for r in ok) else None),
             "statuses": {s: sum(1 for r in sel if r["status"] == s) for s in sorted({r["status"] for r in sel})},
+            "wrong_matches_per_image": (float(np.mean([r["n_wrong_matches"] for r in ok]))
+                                        if ok and all("n_wrong_matches" in r for r in ok) else None),
+            "matches_per_image": float(np.mean([r["n_matches"] for r in ok])) if ok else None,
         }
     return out
 
@@ -127,8 +131,8 @@ def summarise(rows: list[dict]) -> dict:
 def prior_ratios(rows: list[dict], rng: np.random.Generator, resamples: int = 2000) -> dict:
     """Median position error of a method over the better of box and held, with a paired bootstrap.
 
-    For ``core`` and ``oracle``: the default (MAP) and the known attitude (oracle only) over
-    ``min(median box, median held)``; scenes without a pose in any of the compared rows are left
+    For ``core`` and ``oracle``: the default (MAP), and for the oracle also the known attitude and
+    the uniform posterior, over ``min(median box, median held)``; scenes without a pose in any of the compared rows are left
     out. The bootstrap resamples scenes (all methods together) and gives the 5 and 95 % points.
     """
     out = {}
@@ -186,7 +190,7 @@ def plot_sweep(results: dict, path: Path) -> None:
     noise = [float(k) for k in levels]
     fig, ax = plt.subplots(figsize=(6.0, 4.0), dpi=110)
     compare = results["config"].get("compare_priors", False)
-    if compare:  # issue 14: the prior treatments and the two bounds, medians only
+    if compare:  # issue 14: the prior treatments and the two references, medians only
         styles = {"core": ("tab:blue", "-"), "core (box)": ("tab:green", "-"),
                   "core (attitude held)": ("tab:orange", "-"),
                   "oracle (uniform posterior)": ("tab:purple", "--"), "oracle (attitude known)": ("tab:gray", ":")}
@@ -229,7 +233,8 @@ def main() -> None:
                         help="override a LocateConfig value, e.g. --set rematch_iterations=0")
     parser.add_argument("--hold-attitude", action="store_true", help="also run with the attitude held at the prior")
     parser.add_argument("--compare-priors", action="store_true",
-                        help="also the box fit, the held attitude and the known attitude, and the ratio table")
+                        help="also the box fit, the held attitude, the known attitude and the uniform "
+                             "posterior, and the ratio table")
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "locate.json")
     parser.add_argument("--plot", type=Path, default=None, help="also draw the noise sweep to this PNG")
     parser.add_argument("--plot-only", action="store_true", help="redraw --plot from an existing --out JSON")
@@ -260,15 +265,16 @@ def main() -> None:
     for noise in args.noise:
         rng = np.random.default_rng(args.seed)
         rows: list[dict] = []
-        scene = 0
-        for _ in range(args.scenes):
+        for scene in range(args.scenes):
             off_nadir, position, R, gt_rows, gt = make_case(index, camera, rng, args.min_gt_axis_px)
             det, _, source = simulate_detections(gt, camera, DetectionNoise(noise, args.outliers, args.misses), rng)
             prior = draw_prior(position, R, 11_000.0, 0.02, rng)
             real = source >= 0
             craters = index.craters.subset(gt_rows[source[real]])
-            bounds = [" (attitude known)", " (uniform posterior)"] if args.compare_priors else []
-            for suffix in variants + bounds:
+            true_id = np.full(det.shape[0], -1, dtype=np.int64)  # each detection's crater, -1: spurious
+            true_id[real] = craters.crater_id
+            references = [" (attitude known)", " (uniform posterior)"] if args.compare_priors else []
+            for suffix in variants + references:
                 if suffix == " (attitude known)":
                     p = dataclasses.replace(prior, R_moon_from_cam=R, sigma_att_deg=0.0)
                 else:
@@ -277,7 +283,7 @@ def main() -> None:
                 t = time.perf_counter()
                 oracle = estimate_pose(det[real], craters, p, camera, config=c.pose)
                 oracle = dataclasses.replace(oracle, runtime_s=time.perf_counter() - t)
-                if suffix in bounds:
+                if suffix in references:
                     pairs = ((f"oracle{suffix}", oracle),)
                 else:
                     est = locate_image(det, p, index, camera, c)
@@ -288,6 +294,8 @@ def main() -> None:
                            else "few-inliers", "runtime_s": e.runtime_s, "off_nadir_deg": off_nadir,
                            "n_detections": int(det.shape[0]), "n_truth": int(gt.shape[0]),
                            "n_matches": e.n_matches}
+                    if method.startswith("core") and e.ok:  # identification quality: matches to the wrong crater
+                        row["n_wrong_matches"] = int(np.sum(true_id[e.matches[:, 0]] != e.matched_crater_id))
                     if keep:
                         row["position_error_m"] = float(np.linalg.norm(e.position_moon - position))
                         row["angular_error_deg"] = float(np.degrees(angular_error_rad(e.R_moon_from_cam, R)))
@@ -295,7 +303,6 @@ def main() -> None:
                         row["sigma_pos_m"] = float(getattr(e, "sigma_pos_m", np.nan))
                     row["scene"] = scene
                     rows.append(row)
-            scene += 1
         summary = summarise(rows)
         if args.compare_priors:
             summary["prior_ratios"] = prior_ratios(rows, np.random.default_rng(args.seed))
@@ -305,6 +312,10 @@ def main() -> None:
                                                                         "true_craters_per_image", "prior_ratios")})
         print(f"median detections per image: {summary['detections_per_image']['median']:.0f}, "
               f"true craters per image: {summary['true_craters_per_image']['median']:.0f}")
+        for method in ("core", "core (box)"):
+            if summary.get(method, {}).get("wrong_matches_per_image") is not None:
+                print(f"{method}: {summary[method]['matches_per_image']:.1f} matches per posed image, "
+                      f"{summary[method]['wrong_matches_per_image']:.1f} of them to the wrong crater")
         if args.compare_priors:
             print_ratios(summary["prior_ratios"])
         results["levels"][str(noise)] = summary

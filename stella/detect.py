@@ -67,7 +67,12 @@ def images_of_folder(folder: str | Path) -> list[tuple[int, Path]]:
 
 def images_of_dataset(dataset: Dataset, split: str | None = None) -> list[tuple[int, Path]]:
     """``(image_id, path)`` of a dataset's images (a split, or all); missing files are an error."""
-    items = [(int(i), dataset.image_path(int(i))) for i in dataset.split_ids(split)]
+    return dataset_images(dataset, dataset.split_ids(split))
+
+
+def dataset_images(dataset: Dataset, image_ids: Sequence[int]) -> list[tuple[int, Path]]:
+    """``(image_id, path)`` of the given images of a dataset; missing files are an error."""
+    items = [(int(i), dataset.image_path(int(i))) for i in image_ids]
     missing = [path for _, path in items if not path.is_file()]
     if missing:
         raise InputError(f"{missing[0]}: image not found ({len(missing)} of {len(items)} images of {dataset.root} "
@@ -250,12 +255,12 @@ def write_detections(plan: DetectionPlan, results: Sequence[tuple[int, np.ndarra
                      threads: int | None, source: str | None, executor: str, workers: int,
                      started: float) -> DetectResult:
     """Write the detections table of a run and its manifest (atomically); the run's counts."""
+    from training.inference import ELLIPSE_FIT
+
     table = detections_table(results)
     atomic_write_table(plan.out, table)
     seconds = [r[3] for r in results]
     per_image = float(np.mean(seconds)) if seconds else float("nan")
-    from training.inference import ELLIPSE_FIT
-
     manifest = build_manifest(
         "stella detect", config={"threshold": plan.threshold, "device": plan.device, "threads": threads,
                                  "min_semi_minor_px": MIN_SEMI_MINOR_PX, "ellipse_fit": ELLIPSE_FIT},

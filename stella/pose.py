@@ -19,7 +19,7 @@ The first step is the plain data fit (no scale known yet). The box stays a hard 
 ``prior = "uniform"`` reads the box as the uniform distribution it states and returns the posterior
 mean (the minimum-mean-squared-error pose) and covariance of the box fit's Laplace approximation
 truncated to the box (see :func:`_uniform_posterior`); it is the exact Bayes estimate where priors
-really are drawn uniformly, as in the paper's simulations, and the benchmark's bound for issue 14.
+really are drawn uniformly, as in the paper's simulations, and the benchmark's reference for issue 14.
 Every pose carries a covariance (6, 6): the inverse of the Gauss-Newton information at the
 solution, ``J^T W J / (w_bar sigma^2)`` (Tukey weights ``W``, normalised by their mean over the
 inliers so that ordinary inliers count fully) plus the prior's ``diag(1 / s^2)``.
@@ -229,14 +229,34 @@ def pose_covariance(x: np.ndarray, weights: np.ndarray, sigma_px: float, detecti
     block (zero half-width) has zero covariance.
     """
     geo = craters if isinstance(craters, _MatchedCraters) else _MatchedCraters.from_craters(craters)
-    _, J = _residuals_and_jacobian(np.asarray(x, float), detections, geo, prior, camera, config.fd_step)
+    H, _ = _image_information(np.asarray(x, float), weights, sigma_px, detections, geo, prior, camera, config)
+    return _covariance_from_information(H, prior, config)
+
+
+def _image_information(x: np.ndarray, weights: np.ndarray, sigma_px: float, detections: np.ndarray,
+                       craters: _MatchedCraters, prior: PosePrior, camera: Camera,
+                       config: PoseConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss-Newton information ``J^T W J / (w_bar sigma^2)`` (6, 6) of the image term at ``x`` and
+    its gradient ``J^T W r / (w_bar sigma^2)`` (6,), in the unit-box parameters."""
+    r, J = _residuals_and_jacobian(x, detections, craters, prior, camera, config.fd_step)
     inlier = weights > 0
     w5 = np.repeat(weights / (weights[inlier].mean() if inlier.any() else 1.0), 5)
-    H = (J.T * w5) @ J / sigma_px ** 2 + np.diag(_prior_precision(prior, config))
+    return (J.T * w5) @ J / sigma_px ** 2, J.T @ (w5 * r) / sigma_px ** 2
+
+
+def _box_scale(prior: PosePrior) -> np.ndarray:
+    """(6,) box half-widths: rad for the rotation vector, m for the position (unit box -> SI)."""
+    return np.repeat([np.radians(prior.sigma_att_deg), prior.sigma_pos_m], 3)
+
+
+def _covariance_from_information(H: np.ndarray, prior: PosePrior, config: PoseConfig) -> np.ndarray:
+    """:func:`pose_covariance` from the image information: the prior's precision added, inverted
+    over the free parameters, scaled to rad and m."""
+    H = H + np.diag(_prior_precision(prior, config))
     free = _free_parameters(prior)
     cov = np.zeros((6, 6))
     cov[np.ix_(free, free)] = np.linalg.pinv(H[np.ix_(free, free)])
-    scale = np.repeat([np.radians(prior.sigma_att_deg), prior.sigma_pos_m], 3)
+    scale = _box_scale(prior)
     return cov * np.outer(scale, scale)
 
 
@@ -340,25 +360,26 @@ def estimate_pose(detections: np.ndarray, craters: CraterSet, prior: PosePrior, 
     final_weights = tukey_weights(f, c)
     if config.sigma_px is None:
         sigma = max(residual_scale_px(res, final_weights > 0, n_free), config.min_sigma_px)
-    covariance = pose_covariance(x, final_weights, sigma, detections, craters, prior, camera, config)
+    information, gradient = _image_information(x, final_weights, sigma, detections, craters, prior, camera, config)
+    covariance = _covariance_from_information(information, prior, config)
     if config.prior == "uniform":
-        x, covariance = _uniform_posterior(x, final_weights, sigma, detections, craters, prior, camera, config)
+        x, covariance = _uniform_posterior(x, information, gradient, covariance, prior)
     R = prior.R_moon_from_cam @ axis_angle_to_matrix(x[:3] * np.radians(prior.sigma_att_deg))
     r = prior.position_moon + x[3:] * prior.sigma_pos_m
     return PoseEstimate("ok", r, R, n_matches=n, n_inliers=int(np.sum(f <= c)), residuals=f,
                         covariance=covariance, sigma_px=float(sigma))
 
 
-def _uniform_posterior(x: np.ndarray, weights: np.ndarray, sigma: float, detections: np.ndarray,
-                       craters: _MatchedCraters, prior: PosePrior, camera: Camera, config: PoseConfig,
-                       draws: int = 16384, min_effective: float = 64.0) -> tuple[np.ndarray, np.ndarray]:
+def _uniform_posterior(x: np.ndarray, information: np.ndarray, gradient: np.ndarray, laplace: np.ndarray,
+                       prior: PosePrior, draws: int = 16384, min_effective: float = 64.0
+                       ) -> tuple[np.ndarray, np.ndarray]:
     """Posterior mean and covariance of the pose under the box read as a uniform prior.
 
     The image term is its Laplace approximation at the box fit ``x``: a Gaussian ``N(mu, H^-1)``
-    with ``H = J^T W J / (w_bar sigma^2)`` and ``mu`` one unbounded Gauss-Newton step from ``x``.
-    The posterior is that Gaussian truncated to the unit box. Its mean and covariance come from
-    seeded (deterministic) Monte Carlo, whichever of two samplers has the larger effective sample
-    size:
+    with ``H`` the ``information`` of :func:`_image_information` and ``mu`` one unbounded
+    Gauss-Newton step (``gradient``) from ``x``. The posterior is that Gaussian truncated to the
+    unit box. Its mean and covariance come from seeded (deterministic) Monte Carlo, whichever of
+    three samplers has the largest effective sample size:
 
     * draws of the Gaussian kept where they fall inside the box (good when the image is sharper
       than the box);
@@ -369,15 +390,11 @@ def _uniform_posterior(x: np.ndarray, weights: np.ndarray, sigma: float, detecti
       box is sharper than the image in every parameter).
 
     Where none reaches ``min_effective`` draws (the image insists on a pose far outside the box),
-    the box fit and its Laplace covariance stand.
+    the box fit and its ``laplace`` covariance stand.
     """
     free = _free_parameters(prior)
-    laplace = pose_covariance(x, weights, sigma, detections, craters, prior, camera, config)
-    r, J = _residuals_and_jacobian(x, detections, craters, prior, camera, config.fd_step)
-    inlier = weights > 0
-    w5 = np.repeat(weights / (weights[inlier].mean() if inlier.any() else 1.0), 5)
-    H = ((J.T * w5) @ J / sigma ** 2)[np.ix_(free, free)]
-    g = (J.T @ (w5 * r) / sigma ** 2)[free]
+    H = information[np.ix_(free, free)]
+    g = gradient[free]
     try:
         cov = np.linalg.inv(H)
         L = np.linalg.cholesky(cov)
@@ -428,7 +445,7 @@ def _uniform_posterior(x: np.ndarray, weights: np.ndarray, sigma: float, detecti
     mean[free] = mean_free
     posterior = np.zeros((6, 6))
     posterior[np.ix_(free, free)] = (centred * w[:, None]).T @ centred
-    scale = np.repeat([np.radians(prior.sigma_att_deg), prior.sigma_pos_m], 3)
+    scale = _box_scale(prior)
     return mean, posterior * np.outer(scale, scale)
 
 

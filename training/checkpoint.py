@@ -20,6 +20,7 @@ import torch
 from stella.config import from_mapping, to_mapping
 from stella.errors import InputError
 from stella.io import atomic_write_bytes, git_commit
+from stella.simulate import canonical_ellipses
 from training.config import ModelConfig, TrainConfig
 from training.model import build_model
 
@@ -135,11 +136,7 @@ def apply_ellipse_bias(ellipses: np.ndarray, bias: np.ndarray) -> np.ndarray:
     if not np.any(bias):
         return out
     out[:, :4] -= np.asarray(bias, dtype=float)
-    out[:, 2:4] = np.maximum(out[:, 2:4], 1e-3)
-    swap = out[:, 3] > out[:, 2]
-    out[swap, 2], out[swap, 3] = out[swap, 3].copy(), out[swap, 2].copy()
-    out[swap, 4] = (out[swap, 4] + np.pi / 2) % np.pi
-    return out
+    return canonical_ellipses(out, min_axis_px=1e-3)
 
 
 def load_detector(path: str | Path, device: str | torch.device = "cpu") -> tuple[torch.nn.Module, dict[str, Any]]:

@@ -158,15 +158,10 @@ def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: 
                             workers=workers, executor=executor, ray_address=ray_address, chunk_size=4,
                             progress="evaluate" if progress else None, unit="image")
     else:
-        from stella.detect import CHUNK_IMAGES, plan_detection
+        from stella.detect import CHUNK_IMAGES, dataset_images, plan_detection
         from stella.io import sha256_file
 
-        items = [(int(i), dataset.image_path(int(i))) for i in ids]
-        missing = [path for _, path in items if not path.is_file()]
-        if missing:
-            raise InputError(f"{missing[0]}: image not found ({len(missing)} of {len(items)} images of "
-                             f"{dataset.root} are missing; render them with datagen render)")
-        plan = plan_detection(checkpoint, items, detections_out, threshold, device, sun)
+        plan = plan_detection(checkpoint, dataset_images(dataset, ids), detections_out, threshold, device, sun)
         key = {**plan.key, "evaluate": sha256_file(dataset.annotations_path)}
         both = run_items(plan.tasks, _evaluate_and_detect_image, init=_init_evaluator, init_args=init_args,
                          workers=workers, executor=executor, ray_address=ray_address, chunk_size=CHUNK_IMAGES,
