@@ -25,10 +25,19 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def build(name: str, out_dir: Path, images: int, workers: int) -> Path:
+def world_overrides(world: str) -> list[str]:
+    """``--set`` values that render and label a test set in ``world`` (``legacy``: the configs as they are)."""
+    if world == "legacy":
+        return ["render.world=legacy", "masks.world=legacy"]
+    from datagen.render import MOON_RENDER_SETTINGS
+
+    return [f"render.{key}={value}" for key, value in MOON_RENDER_SETTINGS.items()] + ["masks.world=moon"]
+
+
+def build(name: str, out_dir: Path, images: int, workers: int, world: str = "legacy") -> Path:
     from datagen.dataset import build_dataset, load_dataset_config
 
-    folder = out_dir / name
+    folder = out_dir / (name if world == "legacy" else f"{name}_{world}")
     if (folder / "manifest.json").is_file() and (folder / "annotations.json").is_file():
         return folder
     if name == "cresent_plus_test":
@@ -37,12 +46,12 @@ def build(name: str, out_dir: Path, images: int, workers: int) -> Path:
     else:
         config_path = ROOT / "configs" / "cresent365_dataset.yaml"
         overrides = [f"limit={images}"]
-    config = load_dataset_config(config_path, overrides)
+    config = load_dataset_config(config_path, overrides + world_overrides(world))
     build_dataset(config, folder, workers=workers, config_path=config_path)
     return folder
 
 
-def run(checkpoint: Path, out_dir: Path, images: int, workers: int) -> dict:
+def run(checkpoint: Path, out_dir: Path, images: int, workers: int, world: str = "legacy") -> dict:
     import torch
 
     from stella.evaluate import evaluate, load_evaluate_config
@@ -50,12 +59,12 @@ def run(checkpoint: Path, out_dir: Path, images: int, workers: int) -> dict:
     from training.evaluation import PAPER_TABLE3
 
     torch.set_num_threads(1)
-    results = {"checkpoint": str(checkpoint), "images_per_set": images, "sets": {}}
+    results = {"checkpoint": str(checkpoint), "images_per_set": images, "world": world, "sets": {}}
     for name, paper in (("cresent_plus_test", "CRESENT+"), ("cresent365_test", "CRESENT-365")):
-        folder = build(name, out_dir, images, workers)
+        folder = build(name, out_dir, images, workers, world)
         started = time.perf_counter()
         config = load_evaluate_config(None, [])
-        run_dir = out_dir / f"eval_{name}"
+        run_dir = out_dir / f"eval_{folder.name}_{checkpoint.stem}"
         evaluation = evaluate(run_dir, str(checkpoint), config, dataset_dir=folder, workers=workers, progress=True,
                               echo=print)
         cda = read_json(run_dir / "cda_metrics.json")
@@ -95,9 +104,11 @@ def main() -> None:
     parser.add_argument("--images", type=int, default=40, help="images per test set")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out-dir", type=Path, default=Path("/tmp/bench_cda"))
+    parser.add_argument("--world", choices=("legacy", "moon"), default="legacy",
+                        help="render and label the test sets in this world (docs/world.md)")
     parser.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "cda.json")
     args = parser.parse_args()
-    results = run(args.checkpoint, args.out_dir, args.images, args.workers)
+    results = run(args.checkpoint, args.out_dir, args.images, args.workers, args.world)
     print_table(results)
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(results, indent=2) + "\n")

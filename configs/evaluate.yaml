@@ -13,3 +13,12 @@ min_inliers: [3, 4, 5, 6, 7, 8, 9, 10]
 od_method: core-6          # the paper feeds STELLA-core-6 fixes to STELLA-OD
 detector_threshold: null   # null: the checkpoint's best-F1 threshold
 worst_images: 4
+prior: fixed               # or sequential: priors predicted by STELLA-OD from the earlier fixes (--prior)
+sequential:                # docs/methods.md, section 8 (the sequential prior)
+  k_sigma: 3.0             # box half-width in OD sigmas ...
+  floor_pos_m: 500.0       # ... but at least this, m
+  min_fixes: 8             # fewer earlier fixes: the fixed prior
+  disagree_k: 5.0          # the latest fixes beyond this gate distance ...
+  disagree_fixes: 2        # ... all of this many: the fixed prior
+  reset_after_misses: 3    # images in a row with detections but no fix: the fixed prior
+  history_days: 2.0        # the OD fits the fixes of the last days

@@ -52,6 +52,9 @@ class RandomPoseConfig:
     """CRESENT+-like pose sampler (module docstring). Angles in degrees, as people type them."""
 
     altitude_km: float = 100.0
+    #: Multi-scale datasets: [lo, hi] km, each pose's altitude drawn log-uniformly in it (so every
+    #: ground sample distance octave is equally represented); null: every pose at ``altitude_km``.
+    altitude_range_km: tuple[float, float] | None = None
     off_nadir_deg: tuple[float, ...] = (20.0, 25.0, 30.0, 35.0, 40.0, 45.0, 50.0, 55.0, 60.0, 65.0)
     solar_angle_range_deg: tuple[float, float] = (20.0, 60.0)
     #: (lat_min, lat_max, lon_min, lon_max) of the sub-spacecraft point, or None: the whole Moon.
@@ -62,6 +65,11 @@ class RandomPoseConfig:
     def validate(self) -> None:
         if not (math.isfinite(self.altitude_km) and self.altitude_km > 0):
             raise ConfigError(f"field 'poses.random.altitude_km', value {self.altitude_km!r}: must be positive")
+        if self.altitude_range_km is not None:
+            rng_ok = len(self.altitude_range_km) == 2 and all(math.isfinite(a) for a in self.altitude_range_km)
+            if not rng_ok or not 0.0 < self.altitude_range_km[0] <= self.altitude_range_km[1]:
+                raise ConfigError(f"field 'poses.random.altitude_range_km', value {list(self.altitude_range_km)!r}: "
+                                  "needs [lo, hi] km with 0 < lo <= hi")
         if not self.off_nadir_deg or any(not 0.0 <= a < 90.0 for a in self.off_nadir_deg):
             raise ConfigError(f"field 'poses.random.off_nadir_deg', value {list(self.off_nadir_deg)!r}: "
                               "needs one or more angles in [0, 90)")
@@ -132,15 +140,22 @@ def sample_random_poses(config: RandomPoseConfig, n_poses: int, rng: np.random.G
     sun_azimuth = rng.uniform(0.0, 2.0 * np.pi, n)
     solar = rng.uniform(*config.solar_angle_range_deg, n)
     off_nadir = np.resize(np.asarray(config.off_nadir_deg, dtype=float), n)
+    if config.altitude_range_km is None:
+        altitude_m = np.full(n, 1000.0 * config.altitude_km)
+    else:  # drawn last, so that a config without a range draws as before
+        lo, hi = np.log(config.altitude_range_km[0]), np.log(config.altitude_range_km[1])
+        altitude_m = 1000.0 * np.exp(rng.uniform(lo, hi, n))
 
     up = latlon_to_unit(lat, lon)
     frames = local_enu_frame(up) if n else np.zeros((0, 3, 3))
     along = np.cos(heading)[:, None] * frames[:, :, 1] + np.sin(heading)[:, None] * frames[:, :, 0]
-    position = (MOON_RADIUS_M + 1000.0 * config.altitude_km) * up
+    position = (MOON_RADIUS_M + altitude_m)[:, None] * up
     R = nominal_attitude(position, along, np.radians(off_nadir)) if n else np.zeros((0, 3, 3))
     ground, hit = boresight_sphere_intersection(position, R) if n else (np.zeros((0, 3)), np.zeros(0, bool))
     if n and not hit.all():
-        raise ValueError("a sampled boresight misses the Moon; lower the off-nadir angles")
+        k = int(np.flatnonzero(~hit)[0])
+        raise ValueError(f"a sampled boresight misses the Moon ({off_nadir[k]:g} deg off nadir from "
+                         f"{altitude_m[k] / 1000.0:.0f} km); lower the off-nadir angles or the altitude")
     g_up = unit_vectors(ground) if n else ground
     g_frames = local_enu_frame(g_up) if n else np.zeros((0, 3, 3))
     s_r = np.radians(solar)
@@ -155,7 +170,7 @@ def sample_random_poses(config: RandomPoseConfig, n_poses: int, rng: np.random.G
         "qw": q[:, 0], "qx": q[:, 1], "qy": q[:, 2], "qz": q[:, 3],
         "sun_x": sun[:, 0], "sun_y": sun[:, 1], "sun_z": sun[:, 2],
         "solar_angle_deg": solar, "off_nadir_deg": off_nadir,
-        "altitude_m": np.full(n, 1000.0 * config.altitude_km),
+        "altitude_m": altitude_m,
     }
     return pa.table({name: columns[name] if isinstance(columns[name], pa.Array)
                      else pa.array(np.ascontiguousarray(columns[name], dtype=np.float64), pa.float64())

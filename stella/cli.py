@@ -166,6 +166,10 @@ def evaluate_command(
     ray_address: Optional[str] = ray_address_option(),
     device: str = device_option("detection, and rendering with --orbit-days"),
     progress: bool = progress_option(),
+    prior: Optional[str] = typer.Option(None, "--prior", help="Prior poses: fixed (the paper's: the true pose "
+                                        "perturbed within 11 km / 0.02 deg) or sequential (images in time order, "
+                                        "each position predicted by STELLA-OD from the earlier fixes); overrides "
+                                        "the config's 'prior' (default fixed)."),
     detector: Optional[str] = deprecated_option("--detector"),
 ) -> None:
     """A detector judged end to end: detect -> priors -> locate -> OD -> metrics -> report."""
@@ -184,7 +188,9 @@ def evaluate_command(
     detector = checkpoint
     check_writable(out, "--out", "dir")
     check_run_options(workers, executor, device)  # before any stage, as every other check
-    resolved = load_evaluate_config(config, overrides or ())
+    if prior is not None and prior not in ("fixed", "sequential"):
+        raise InputError(f"--prior, {prior!r}: must be fixed or sequential")
+    resolved = load_evaluate_config(config, list(overrides or ()) + ([f"prior={prior}"] if prior else []))
     result = evaluate(out, detector, resolved, dataset_dir=dataset, orbit_days=orbit_days, catalogue=catalogue,
                       workers=workers, executor=executor, ray_address=ray_address, device=device,
                       progress=progress, echo=typer.echo)

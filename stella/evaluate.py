@@ -9,7 +9,10 @@ Stages, each writing into the run folder with its manifest (docs/conventions.md)
    (resumable part files), or the paper's geometry-only setting:
    ground truth with noise, spurious and missed detections;
 3. ``priors``: the true poses perturbed within 11 km / 0.02 deg (``priors.parquet``);
-4. ``locate``: STELLA-core, with ``core-X`` rows for every X of ``min_inliers``;
+4. ``locate``: STELLA-core, with ``core-X`` rows for every X of ``min_inliers``; or, with
+   ``prior: sequential``, ``fixed-locate`` / ``fixed-od`` / ``fixed-metrics`` (the fixed prior's
+   run, into ``fixed/``, for the comparison) and ``sequential``: the images in time order, each
+   with the prior that STELLA-OD predicts from the earlier fixes (:mod:`stella.sequential`);
 5. ``od``: STELLA-OD from the fixes of ``od_method``, propagated to every epoch;
 6. ``metrics``: ``metrics.json`` (per method: counts, mean/median/std/rms of each error);
 7. ``report``: ``report.md`` and a self-contained ``report.html`` with the tables and plots.
@@ -39,6 +42,7 @@ import stella.locate
 import stella.od.tables
 import stella.report
 import stella.scoring
+import stella.sequential
 from datagen.config import load_orbit_config
 from stella.config import bounded, load_config, to_mapping
 from stella.errors import ConfigError, InputError, StellaError
@@ -48,6 +52,7 @@ from stella.io.runner import check_runner_options, hold_output
 from stella.io.schema import CATALOGUE
 from stella.locate import LocateConfig
 from stella.od.api import ODConfig
+from stella.sequential import SequentialSettings
 from stella.simulate import DetectionNoise
 from stella.types import PRIOR_SIGMA_ATT_DEG, PRIOR_SIGMA_POS_M
 
@@ -95,6 +100,10 @@ class EvaluateConfig:
     run_od: Literal["auto", "always", "never"] = "auto"
     #: Images drawn in the report's worst-images panel.
     worst_images: int = bounded(4, ge=0, le=100)
+    #: Prior poses: ``fixed`` (the paper: the truth perturbed within ``priors``) or ``sequential``
+    #: (positions predicted by STELLA-OD from the earlier images' fixes; ``stella evaluate --prior``).
+    prior: Literal["fixed", "sequential"] = "fixed"
+    sequential: SequentialSettings = field(default_factory=SequentialSettings)
 
     def validate(self) -> None:
         """Refuse a config without ``min_inliers`` or with an ``od_method`` that is none of its rows.
@@ -106,6 +115,8 @@ class EvaluateConfig:
         """
         if not self.min_inliers:
             raise ConfigError("field 'min_inliers', value []: needs at least one X (the core-X rows)")
+        if self.prior not in ("fixed", "sequential"):
+            raise ConfigError(f"field 'prior', value {self.prior!r}: must be one of fixed, sequential")
         valid = {"core"} | {f"core-{x}" for x in self.min_inliers}
         if self.od_method not in valid:
             raise ConfigError(f"field 'od_method', value {self.od_method!r}: must be one of "
@@ -216,6 +227,17 @@ class StageLog:
         atomic_write_json(self.path, self.stages)
         echo(f"[{name}] done in {wall:.1f} s")
         return True
+
+    def forget(self, name: str) -> None:
+        """Drop a stage's record (and write ``stages.json`` at once) before another stage overwrites its output.
+
+        Parameters
+        ----------
+        name : str
+            The stage whose output is about to be replaced (nothing happens when it has no record).
+        """
+        if self.stages.pop(name, None) is not None:
+            atomic_write_json(self.path, self.stages)
 
 
 # -- the dataset stage -------------------------------------------------------------------------------
@@ -574,9 +596,15 @@ def _evaluate_stages(run: Path, detector: str, config: EvaluateConfig, dataset_d
     state = _RunState(run=run, detector=detector, config=config, workers=workers, executor=executor,
                       ray_address=ray_address, device=device, progress=progress, echo=echo, log=StageLog.open(run))
     _dataset_stage(state, dataset_dir, orbit_days, catalogue)
+    state.with_od = _wants_od(state)
+    _check_prior_mode(state)
     _detect_stage(state)
     _priors_stage(state)
-    _locate_stage(state)
+    if config.prior == "sequential":
+        _fixed_reference_stages(state)
+        _sequential_stage(state)
+    else:
+        _locate_stage(state)
     _od_stage(state)
     metrics = _metrics_stage(state)
     _report_stage(state)
@@ -661,27 +689,89 @@ def _priors_stage(state: _RunState) -> None:
         state.dataset.root, state.priors, settings.sigma_pos_m, settings.sigma_att_deg, settings.seed))
 
 
-def _locate_stage(state: _RunState) -> None:
-    """``locate``: STELLA-core on the detections and priors, with the ``core-X`` rows."""
+def _locate_key(state: _RunState) -> str:
+    """The key of STELLA-core with the fixed prior: its settings, the detections, priors, catalogue, camera."""
     config = state.config
-    key = stage_key({"locate": to_mapping(config.locate), "min_inliers": list(config.min_inliers)},
-                    {"detections": state.detections, "priors": state.priors, "catalogue": state.catalogue_path,
-                     "camera": state.camera_path})
-    state.stage("locate", key, [state.estimates], lambda: stella.locate.locate_files(
-        state.detections, state.priors, state.catalogue_path, state.camera_path, state.estimates,
-        config=config.locate, min_inliers=config.min_inliers, workers=state.workers, progress=state.progress,
-        executor=state.executor, ray_address=state.ray_address))
+    return stage_key({"locate": to_mapping(config.locate), "min_inliers": list(config.min_inliers)},
+                     {"detections": state.detections, "priors": state.priors, "catalogue": state.catalogue_path,
+                      "camera": state.camera_path})
+
+
+def _locate_stage(state: _RunState, out: Path | None = None, name: str = "locate") -> None:
+    """``locate``: STELLA-core on the detections and fixed priors, with the ``core-X`` rows (into ``out``)."""
+    config, out = state.config, out or state.estimates
+
+    def work() -> None:
+        if out == state.estimates:
+            state.log.forget("sequential")  # its estimates.parquet is about to be replaced
+        stella.locate.locate_files(state.detections, state.priors, state.catalogue_path, state.camera_path, out,
+                                   config=config.locate, min_inliers=config.min_inliers, workers=state.workers,
+                                   progress=state.progress, executor=state.executor, ray_address=state.ray_address)
+
+    state.stage(name, _locate_key(state), [out], work)
+
+
+def _check_prior_mode(state: _RunState) -> None:
+    """``prior: sequential`` needs epochs of one orbit (the OD predicts the priors)."""
+    if state.config.prior == "sequential" and not state.with_od:
+        raise InputError(f"--prior, 'sequential': the poses of {state.dataset.root} are not epochs of one orbit "
+                         "(STELLA-OD predicts the priors; set run_od=always to force it)")
+
+
+def _fixed_reference_stages(state: _RunState) -> None:
+    """The fixed prior's run beside a sequential one, into ``fixed/``: locate, OD and metrics."""
+    folder = state.run / "fixed"
+    folder.mkdir(exist_ok=True)
+    estimates, od, metrics = folder / "estimates.parquet", folder / "od.parquet", folder / "metrics.json"
+    _locate_stage(state, estimates, "fixed-locate")
+    if state.with_od:
+        state.stage("fixed-od", _od_key(state, estimates), [od], lambda: stella.od.tables.run_od_files(
+            estimates, state.poses_path, od, method=state.config.od_method, config=state.config.od))
+    scored = [estimates, od] if state.with_od else [estimates]
+    key = stage_key({"with_od": state.with_od}, {"estimates": estimates, "od": od, "poses": state.poses_path})
+    state.stage("fixed-metrics", key, [metrics], lambda: stella.scoring.write_metrics(scored, state.poses_path,
+                                                                                      metrics))
+
+
+def _sequential_stage(state: _RunState) -> None:
+    """``sequential``: STELLA-core image after image with the OD-predicted priors (``estimates.parquet``)."""
+    config = state.config
+    key = stage_key({"locate": to_mapping(config.locate), "min_inliers": list(config.min_inliers),
+                     "od": to_mapping(config.od), "method": config.od_method,
+                     "sequential": to_mapping(config.sequential)},
+                    {"detections": state.detections, "priors": state.priors, "poses": state.poses_path,
+                     "catalogue": state.catalogue_path, "camera": state.camera_path})
+
+    def work() -> None:
+        state.log.forget("locate")  # its estimates.parquet is about to be replaced
+        stella.sequential.sequential_files(state.detections, state.priors, state.poses_path, state.catalogue_path,
+                                           state.camera_path, state.estimates, config=config.locate,
+                                           od_config=config.od, settings=config.sequential,
+                                           min_inliers=config.min_inliers, method=config.od_method,
+                                           progress=state.progress)
+
+    state.stage("sequential", key, [state.estimates, state.run / "priors.sequential.parquet"], work)
+
+
+def _wants_od(state: _RunState) -> bool:
+    """Whether STELLA-OD runs: ``run_od`` always, or auto on an orbit dataset."""
+    run_od = state.config.run_od
+    return run_od == "always" or (run_od == "auto" and is_orbit_dataset(state.dataset))
+
+
+def _od_key(state: _RunState, estimates: Path) -> str:
+    """The key of STELLA-OD on an estimates file: the OD settings, the method, the estimates and epochs."""
+    return stage_key({"od": to_mapping(state.config.od), "method": state.config.od_method},
+                     {"estimates": estimates, "poses": state.poses_path})
 
 
 def _od_stage(state: _RunState) -> None:
     """``od``: STELLA-OD from the fixes of ``od_method``, or skipped (its record and output removed)
     when the poses are no orbit; sets ``state.with_od``."""
     config = state.config
-    state.with_od = config.run_od == "always" or (config.run_od == "auto" and is_orbit_dataset(state.dataset))
+    state.with_od = _wants_od(state)
     if state.with_od:
-        key = stage_key({"od": to_mapping(config.od), "method": config.od_method},
-                        {"estimates": state.estimates, "poses": state.poses_path})
-        state.stage("od", key, [state.od], lambda: stella.od.tables.run_od_files(
+        state.stage("od", _od_key(state, state.estimates), [state.od], lambda: stella.od.tables.run_od_files(
             state.estimates, state.poses_path, state.od, method=config.od_method, config=config.od))
     else:
         state.echo("[od] skipped: the poses are not epochs of one orbit (set run_od=always to force it)")
@@ -702,9 +792,14 @@ def _metrics_stage(state: _RunState) -> dict:
 
 def _report_stage(state: _RunState) -> None:
     """``report``: ``report.md`` and ``report.html``."""
-    key = stage_key({"worst_images": state.config.worst_images, "detector": state.detector, "report_version": 1},
+    fixed = state.run / "fixed"
+    key = stage_key({"worst_images": state.config.worst_images, "detector": state.detector, "report_version": 2,
+                     "prior": state.config.prior},
                     {"metrics": state.metrics_path, "estimates": state.estimates, "od": state.od,
-                     "detections": state.detections, "cda": state.cda_metrics})
+                     "detections": state.detections, "cda": state.cda_metrics,
+                     "truth": state.run / "detections.truth.parquet", "gt": state.gt_path,
+                     "fixed_metrics": fixed / "metrics.json", "fixed_estimates": fixed / "estimates.parquet",
+                     "sequential_priors": state.run / "priors.sequential.parquet"})
     state.stage("report", key, [state.report_md, state.report_html], lambda: stella.report.write_report(
         state.run, state.dataset, state.detector, state.config, state.catalogue_path, state.log.stages))
 

@@ -22,7 +22,7 @@ from threadpoolctl import threadpool_limits
 
 from catalogue_tools.index import CatalogueIndex
 from stella.config import bounded, check_bounds
-from stella.geometry import Camera, matrix_to_quaternion
+from stella.geometry import MOON_RADIUS_M, Camera, matrix_to_quaternion
 from stella.identify import IdentifyConfig, effective_epsilon, identify_craters, match_at_position
 from stella.io import atomic_write_json, atomic_write_table, build_manifest, sha256_file
 from stella.io.readers import read_camera, read_detections, read_priors  # noqa: F401 (re-exported)
@@ -46,6 +46,14 @@ class LocateConfig:
     gate_probability: float = bounded(0.5, ge=0, lt=1)  # re-matched pairs kept only if true with at least this posterior probability
     #                                (issue 21: Gaussian noise of the image's estimated sigma against chance
     #                                matches spread over the re-match tolerance; 0: no gate)
+    #: Identification by projection: when the prior's box moves a crater by at most this many px in the
+    #: image (:func:`prior_spread_px`; a sequential prior of a few hundred metres), the catalogue is matched
+    #: at the prior pose directly and CID's search is skipped (it runs when that gives no pose); 0: never.
+    projection_max_spread_px: float = bounded(8.0, ge=0, lt=1e6)
+    #: Projection matches lie within the prior's spread plus this margin (detection noise), ellipse distance.
+    projection_margin_px: float = bounded(6.0, gt=0, lt=1e6)
+    #: A pose from projection matches is kept with at least this many inliers (else CID runs).
+    projection_min_inliers: int = bounded(8, ge=3)
 
     def validate(self) -> None:
         """The declared bounds, also for configs built in code (the loader checks them on loading)."""
@@ -90,12 +98,19 @@ def locate_image(detections: np.ndarray, prior: PosePrior, index, camera: Camera
     if detections.shape[0] == 0:
         return failed_estimate("no-detections", time.perf_counter() - start)
     craters = _sub_catalogue(index, prior, camera, config)
-    identification = identify_craters(detections, craters, prior, camera, config.identify)
-    if identification.status != "ok":
-        return failed_estimate(identification.status, time.perf_counter() - start, identification.n_matches)
-    matches = identification.matches
-    estimate = estimate_pose(detections[matches[:, 0]], craters.subset(matches[:, 1]), prior, camera,
-                             initial_position_moon=identification.position_moon, config=config.pose)
+    found = _identify_by_projection(detections, craters, prior, camera, config)
+    if found is None:
+        identification = identify_craters(detections, craters, prior, camera, config.identify)
+        cid_s = time.perf_counter() - start
+        if identification.status != "ok":
+            return dataclasses.replace(failed_estimate(identification.status, cid_s, identification.n_matches),
+                                       cid_runtime_s=cid_s)
+        matches = identification.matches
+        estimate = estimate_pose(detections[matches[:, 0]], craters.subset(matches[:, 1]), prior, camera,
+                                 initial_position_moon=identification.position_moon, config=config.pose)
+    else:
+        matches, estimate, matched_at = found
+        cid_s = matched_at - start
     for _ in range(config.rematch_iterations):
         # The PnC pose is far better than the CID hypothesis, so correspondences can be taken
         # again from it, within a threshold set by the residual scale rather than epsilon.
@@ -110,7 +125,52 @@ def locate_image(detections: np.ndarray, prior: PosePrior, index, camera: Camera
             break
         matches, estimate = new_matches, refined
     return dataclasses.replace(estimate, matches=matches, matched_crater_id=craters.crater_id[matches[:, 1]],
-                               runtime_s=time.perf_counter() - start)
+                               runtime_s=time.perf_counter() - start, cid_runtime_s=cid_s)
+
+
+def prior_spread_px(prior: PosePrior, camera: Camera) -> float:
+    """How far the prior's box can move a crater in the image, px (an upper bound).
+
+    A position offset of ``sigma_pos_m`` moves a point at range r by at most ``f sigma_pos / r``
+    px, and r is at least the altitude; an attitude offset of up to sqrt(3) ``sigma_att_deg``
+    (each rotation-vector component within its bound) moves every point by at most ``f`` times it.
+
+    Parameters
+    ----------
+    prior : stella.types.PosePrior
+        The prior pose and the half-widths of its box.
+    camera : stella.geometry.Camera
+        Intrinsics.
+
+    Returns
+    -------
+    float
+        The bound, px.
+    """
+    altitude = max(float(np.linalg.norm(prior.position_moon)) - MOON_RADIUS_M, 1.0)
+    focal = max(camera.fx_px, camera.fy_px)
+    return focal * (prior.sigma_pos_m / altitude + math.sqrt(3.0) * math.radians(prior.sigma_att_deg))
+
+
+def _identify_by_projection(detections: np.ndarray, craters: CraterSet, prior: PosePrior, camera: Camera,
+                            config: LocateConfig) -> tuple[np.ndarray, PoseEstimate, float] | None:
+    """Matches, PnC pose and the time the matching ended (``perf_counter``) from the catalogue projected
+    at a tight prior; None when the prior is too loose (:attr:`LocateConfig.projection_max_spread_px`)
+    or the pose too weak."""
+    spread = prior_spread_px(prior, camera)
+    if config.projection_max_spread_px <= 0 or spread > config.projection_max_spread_px:
+        return None
+    tolerance = spread + config.projection_margin_px
+    matches, _ = match_at_position(detections, craters, prior.position_moon, prior.R_moon_from_cam, camera,
+                                   tolerance)
+    matched_at = time.perf_counter()
+    if matches.shape[0] < max(config.projection_min_inliers, config.pose.min_matches):
+        return None
+    estimate = estimate_pose(detections[matches[:, 0]], craters.subset(matches[:, 1]), prior, camera,
+                             initial_position_moon=prior.position_moon, config=config.pose)
+    if not estimate.ok or estimate.n_inliers < config.projection_min_inliers:
+        return None
+    return matches, estimate, matched_at
 
 
 def rematch(detections: np.ndarray, craters: CraterSet, estimate: PoseEstimate, camera: Camera,
@@ -226,7 +286,7 @@ def estimates_table(image_ids: Sequence[int], estimates: Sequence[PoseEstimate],
     """
     rows: dict[str, list] = {k: [] for k in ("image_id", "method", "status", "x_m", "y_m", "z_m", "qw", "qx", "qy",
                                              "qz", "n_matches", "n_inliers", "runtime_s", "sigma_pos_m",
-                                             "sigma_att_deg")}
+                                             "sigma_att_deg", "cid_runtime_s")}
     methods = [("core", 0)] + [(f"core-{x}", int(x)) for x in min_inliers]
     for image_id, est in zip(image_ids, estimates):
         q = matrix_to_quaternion(est.R_moon_from_cam) if est.ok else np.full(4, np.nan)
@@ -245,6 +305,7 @@ def estimates_table(image_ids: Sequence[int], estimates: Sequence[PoseEstimate],
             rows["n_matches"].append(int(est.n_matches))
             rows["n_inliers"].append(int(est.n_inliers))
             rows["runtime_s"].append(float(est.runtime_s))
+            rows["cid_runtime_s"].append(float(est.cid_runtime_s))
             rows["sigma_pos_m"].append(est.sigma_pos_m if keep else math.nan)
             rows["sigma_att_deg"].append(est.sigma_att_deg if keep else math.nan)
     return pa.table({
@@ -255,6 +316,7 @@ def estimates_table(image_ids: Sequence[int], estimates: Sequence[PoseEstimate],
         "runtime_s": pa.array(rows["runtime_s"], pa.float64()),
         "sigma_pos_m": pa.array(rows["sigma_pos_m"], pa.float64()),
         "sigma_att_deg": pa.array(rows["sigma_att_deg"], pa.float64()),
+        "cid_runtime_s": pa.array(rows["cid_runtime_s"], pa.float64()),
     })
 
 

@@ -628,7 +628,181 @@ def plot_worst_images(errors: dict, run_dir: Path, dataset: Dataset, n: int, pat
     return _save(figure, path)
 
 
+# -- the sequential prior and robustness ------------------------------------------------------------------
+
+COMPARISON_HEADER = ["prior", "core posed %", "core pos median m", "OD pos mean m", "CID runtime median s / image",
+                     "core runtime median s / image"]
+ROBUSTNESS_HEADER = ["bin", "images", "core posed %", "core pos median m"]
+#: Edges of the unmatched-detection fraction bins of the robustness table.
+UNMATCHED_EDGES = (0.0, 0.1, 0.2, 0.3, 0.5, 1.0)
+
+
+def comparison_rows(fixed: dict, sequential: dict) -> list[list[str]]:
+    """Rows: the fixed and the sequential prior side by side (posed %, core median, OD mean, core runtime).
+
+    Parameters
+    ----------
+    fixed, sequential : dict
+        ``metrics.json`` methods of the fixed-prior run (``fixed/metrics.json``) and of the sequential run.
+
+    Returns
+    -------
+    rows : list of list of str
+        One row per prior under :data:`COMPARISON_HEADER` (errors m; runtimes s: the visibility query
+        and identification per image, from ``cid_runtime_s``, and all of STELLA-core, from ``runtime_s``).
+    """
+    rows = []
+    for name, m in (("fixed", fixed), ("sequential", sequential)):
+        core, od = m.get("core", {}), m.get("od")
+        rows.append([name, _fmt(100 * core.get("fraction_with_pose", math.nan), ".1f"),
+                     _fmt(core.get("position_error_m", {}).get("median"), ".1f"),
+                     _fmt(od["position_error_m"].get("mean") if od else None, ".1f"),
+                     _fmt(core.get("cid_runtime_s", {}).get("median"), ".4f"),
+                     _fmt(core.get("runtime_s", {}).get("median"), ".3f")])
+    return rows
+
+
+def unmatched_fractions(run_dir: Path, dataset: Dataset, match_px: float = 3.0) -> dict[int, float]:
+    """Per image, the fraction of its detections that come from no catalogue crater.
+
+    From ``detections.truth.parquet`` where the run has it (simulated detections: ``crater_id``
+    -1 is a spurious one); else a detection counts as matched when a ground-truth ellipse of its
+    image lies within ``max(match_px, 0.25 a)`` px of its centre with a semi-major axis within a
+    factor 1.5 of its own.
+
+    Parameters
+    ----------
+    run_dir : pathlib.Path
+        The run folder (``detections.parquet``).
+    dataset : stella.io.dataset.Dataset
+        The dataset (``gt_ellipses.parquet``, px).
+    match_px : float
+        Least centre distance of a match, px.
+
+    Returns
+    -------
+    fractions : dict of int to float
+        Image id to its unmatched fraction (images without detections are absent).
+    """
+    truth = run_dir / "detections.truth.parquet"
+    if truth.is_file():
+        table = pq.read_table(truth, columns=["image_id", "crater_id"])
+        ids, spurious = table.column("image_id").to_numpy(), table.column("crater_id").to_numpy() < 0
+        return {int(i): float(spurious[ids == i].mean()) for i in np.unique(ids)}
+    table = pq.read_table(run_dir / "detections.parquet", columns=["image_id", "x_px", "y_px", "a_px"])
+    det_ids = table.column("image_id").to_numpy()
+    det = np.column_stack([table.column(c).to_numpy() for c in ("x_px", "y_px", "a_px")])
+    gt_ids, _, gt = dataset.gt_ellipses()
+    out = {}
+    for i in np.unique(det_ids):
+        mine, truth_i = det[det_ids == i], gt[gt_ids == i]
+        if truth_i.shape[0] == 0:
+            out[int(i)] = 1.0
+            continue
+        dist = np.linalg.norm(mine[:, None, :2] - truth_i[None, :, :2], axis=2)
+        ratio = mine[:, None, 2] / truth_i[None, :, 2]
+        near = (dist <= np.maximum(match_px, 0.25 * mine[:, None, 2])) & (ratio < 1.5) & (ratio > 1 / 1.5)
+        out[int(i)] = float(1.0 - near.any(axis=1).mean())
+    return out
+
+
+def robustness_rows(errors: dict, values: dict[int, float], edges, spec: str, missing: float = 0.0
+                    ) -> list[list[str]]:
+    """Rows: core posed % and median position error of the images in each bin of a per-image value.
+
+    Parameters
+    ----------
+    errors : dict
+        :func:`per_image_errors` (method ``core`` is read).
+    values : dict of int to float
+        Per image id the binned value.
+    edges : sequence of float
+        Bin edges, increasing; the last bin includes its upper edge.
+    spec : str
+        Format of the edges in the bin label (``.0f``, ``.0%``).
+    missing : float
+        The value of an image absent from ``values`` (NaN: in no bin).
+
+    Returns
+    -------
+    rows : list of list of str
+        One row per non-empty bin under :data:`ROBUSTNESS_HEADER`.
+    """
+    core = errors["core"]
+    x = np.array([values.get(int(i), missing) for i in core["image_id"]], dtype=float)
+    rows = []
+    for k, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
+        sel = (x >= lo) & ((x < hi) | ((k == len(edges) - 2) & (x <= hi)))
+        if not sel.any():
+            continue
+        err = core["position_error_m"][sel]
+        median = float(np.median(err[np.isfinite(err)])) if np.isfinite(err).any() else None
+        rows.append([f"{format(lo, spec)} to {format(hi, spec)}", str(int(sel.sum())),
+                     _fmt(100 * float(core["ok"][sel].mean()), ".1f"), _fmt(median, ".1f")])
+    return rows
+
+
+def count_edges(counts: dict[int, int], image_ids: np.ndarray) -> list[float]:
+    """Edges of the detections-per-image bins: the quartiles of the counts (0 for images without any).
+
+    Parameters
+    ----------
+    counts : dict of int to int
+        Detections per image id.
+    image_ids : numpy.ndarray
+        Every image of the run.
+
+    Returns
+    -------
+    edges : list of float
+        Increasing, distinct, rounded to whole detections.
+    """
+    x = np.array([counts.get(int(i), 0) for i in image_ids], dtype=float)
+    if x.size == 0:
+        return [0.0, 1.0]
+    edges = np.unique(np.round(np.quantile(x, [0.0, 0.25, 0.5, 0.75, 1.0])))
+    return edges.tolist() if edges.size > 1 else [float(edges[0]), float(edges[0]) + 1.0]
+
+
+def _robustness_sections(run_dir: Path, dataset: Dataset, errors: dict, detections: dict[int, int]) -> list:
+    """The two robustness tables (by detections per image, by unmatched fraction) as report sections."""
+    by_count = robustness_rows(errors, detections, count_edges(detections, errors["core"]["image_id"]), ".0f")
+    by_unmatched = robustness_rows(errors, unmatched_fractions(run_dir, dataset), UNMATCHED_EDGES, ".0%",
+                                   missing=math.nan)  # an image without detections has no fraction
+    source = ("`detections.truth.parquet`" if (run_dir / "detections.truth.parquet").is_file()
+              else "a ground-truth ellipse near the detection's centre")
+    note = f"Unmatched: a detection of no catalogue crater (from {source})."
+    return [("Robustness: detections per image", markdown_table(ROBUSTNESS_HEADER, by_count),
+             html_table(ROBUSTNESS_HEADER, by_count)),
+            ("Robustness: unmatched detections", markdown_table(ROBUSTNESS_HEADER, by_unmatched) + "\n\n" + note,
+             html_table(ROBUSTNESS_HEADER, by_unmatched) + f"<p>{inline_markdown_to_html(note)}</p>")]
+
+
+def _comparison_section(run_dir: Path, metrics: dict) -> tuple[str, str, str] | None:
+    """The fixed-versus-sequential table of a sequential run (None without ``fixed/metrics.json``)."""
+    path = run_dir / "fixed" / "metrics.json"
+    if not path.is_file():
+        return None
+    rows = comparison_rows(read_json(path)["methods"], metrics)
+    note = ""
+    priors = run_dir / "priors.sequential.parquet"
+    if priors.is_file():
+        sources = pq.read_table(priors, columns=["source"]).column("source").to_pylist()
+        note = "Sequential prior sources: " + ", ".join(f"`{k}` {sources.count(k)}" for k in sorted(set(sources))) + "."
+    return ("Fixed versus sequential prior", markdown_table(COMPARISON_HEADER, rows) + ("\n\n" + note if note else ""),
+            html_table(COMPARISON_HEADER, rows) + (f"<p>{inline_markdown_to_html(note)}</p>" if note else ""))
+
+
 # -- the report ------------------------------------------------------------------------------------------
+
+def _sequential_note(config) -> str:
+    """The intro's words on a sequential prior (empty for the fixed one)."""
+    if getattr(config, "prior", "fixed") != "sequential":
+        return ""
+    q = config.sequential
+    return (f" (sequential: positions predicted by STELLA-OD from the earlier `{config.od_method}` fixes, box "
+            f"max({q.k_sigma:g} sigma, {q.floor_pos_m:g} m), the fixed prior before {q.min_fixes} fixes)")
+
 
 def _embed(path: Path) -> str:
     data = base64.b64encode(path.read_bytes()).decode("ascii")
@@ -691,7 +865,8 @@ def write_report(run_dir: Path, dataset: Dataset, detector: str, config, catalog
     stage_rows = [[name, f"{record.get('wall_s', 0):.1f}"] for name, record in stages.items()]
     title = f"STELLA evaluation: {Path(dataset.root).name}, detector {Path(detector).name}"
     intro = (f"Dataset `{dataset.root}` ({n_images:,} images), catalogue `{catalogue_path}`, detector `{detector}`. "
-             f"Priors within {config.priors.sigma_pos_m:g} m / {config.priors.sigma_att_deg:g} deg; "
+             f"Priors within {config.priors.sigma_pos_m:g} m / {config.priors.sigma_att_deg:g} deg"
+             f"{_sequential_note(config)}; "
              f"STELLA-OD from `{config.od_method}` fixes.")
     if detector == "simulated":
         s = config.simulated
@@ -706,6 +881,10 @@ def write_report(run_dir: Path, dataset: Dataset, detector: str, config, catalog
                          html_table(CDA_HEADER, rows) + f"<p>{inline_markdown_to_html(note)}</p>"))
     rows = pose_table_rows(metrics)
     sections.append(("Pose errors", markdown_table(POSE_HEADER, rows), html_table(POSE_HEADER, rows)))
+    comparison = _comparison_section(run_dir, metrics) if getattr(config, "prior", "fixed") == "sequential" else None
+    if comparison is not None:
+        sections.append(comparison)
+    sections += _robustness_sections(run_dir, dataset, errors, detections)
     rows = paper_rows()
     note = ("The paper's CRESENT-365 results (a year of the orbit, its own CDA). `od` rows here carry the core's "
             "attitude, so their angular and surface errors are the attitude's.")

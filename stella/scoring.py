@@ -92,6 +92,7 @@ def score_estimates(estimates_path: str | Path, poses_path: str | Path) -> dict:
     true_ids, true_pos, true_R = read_poses(poses_path)
     data = read_estimates(estimates_path, known_image_ids=true_ids, poses_source=poses_file(poses_path))
     runtime = data["runtime_s"] if "runtime_s" in data else np.full(data["method"].size, np.nan)
+    cid_runtime = data["cid_runtime_s"] if "cid_runtime_s" in data else np.full(data["method"].size, np.nan)
     out: dict = {}
     for name, e in image_errors(data, true_ids, true_pos, true_R).items():
         n_images, n_posed = int(e["ok"].size), int(e["ok"].sum())
@@ -102,6 +103,7 @@ def score_estimates(estimates_path: str | Path, poses_path: str | Path) -> dict:
             "statuses": {str(s): int(c) for s, c in zip(statuses, counts)},
             "position_error_m": _stats(e["position_error_m"]), "angular_error_deg": _stats(e["angular_error_deg"]),
             "surface_error_m": _stats(e["surface_error_m"]), "runtime_s": _stats(runtime[e["rows"]]),
+            "cid_runtime_s": _stats(cid_runtime[e["rows"]]),
         }
     return out
 

@@ -53,6 +53,9 @@ class PoseEstimate:
     runtime_s: float = 0.0
     covariance: np.ndarray = dataclasses.field(default_factory=lambda: np.full((6, 6), np.nan))
     sigma_px: float = float("nan")
+    #: Of ``runtime_s``: the visibility query and crater identification (CID, or matching at a tight
+    #: prior), s; NaN when unknown.
+    cid_runtime_s: float = float("nan")
 
     @property
     def ok(self) -> bool:

@@ -142,7 +142,7 @@ def test_a_killed_evaluation_resumes_to_the_same_report_numbers(smoke, tmp_path,
     assert resumed.stages_run == ["metrics", "report"]
 
     def numbers(metrics):  # runtimes differ from run to run; every error and count must not
-        return {m: {k: v for k, v in values.items() if k != "runtime_s"} for m, values in metrics.items()}
+        return {m: {k: v for k, v in values.items() if k not in ("runtime_s", "cid_runtime_s")} for m, values in metrics.items()}
 
     assert numbers(resumed.metrics) == numbers(reference.metrics)
 

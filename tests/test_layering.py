@@ -9,7 +9,7 @@ any group of a lower layer, never a higher layer nor another group of its own la
 | 1 contract | ``stella.io``, ``stella.config``, ``stella.errors``, ``stella.types``, ``stella`` (the version) |
 | 2 catalogue | ``catalogue_tools`` |
 | 3 stages | ``datagen``; ``training``; navigation (``stella.identify``, ``pose``, ``locate``, ``od``, ``simulate``,
-  ``scoring``, ``datasets``) |
+  ``scoring``, ``datasets``, ``sequential``) |
 | 4 application | ``stella.detect``, ``stella.evaluate``, ``stella.report`` |
 | 5 command lines | every ``cli*`` module (they share ``stella.cli_support``) |
 """
@@ -25,7 +25,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PROJECT = ("stella", "datagen", "catalogue_tools", "training")
 NAVIGATION = ("stella.identify", "stella.pose", "stella.locate", "stella.od", "stella.simulate", "stella.scoring",
-              "stella.datasets")
+              "stella.datasets", "stella.sequential")
 CLI = ("stella.cli", "stella.cli_locate", "stella.cli_support", "datagen.cli", "datagen.cli_images",
        "training.cli", "catalogue_tools.cli")
 #: (layer, group name, module prefixes), bottom to top. A module belongs to the group of its longest prefix.

@@ -330,3 +330,59 @@ def test_locate_resumes_and_restarts_on_new_settings(tmp_path):
     locate_files(*args, config=LocateConfig(min_axis_px=2.0), chunk_size=1, progress=False)  # other settings
     again = pq.read_table(tmp_path / "est.parquet").to_pydict()
     assert again["n_matches"][0] == full["n_matches"][0]
+
+
+class _WholeCatalogue:
+    """An index whose visibility query returns every crater (the scene catalogue is small)."""
+
+    def __init__(self, craters: CraterSet) -> None:
+        self.craters = craters
+
+    def visible_subcatalogue(self, *args, **kwargs) -> np.ndarray:
+        return np.arange(len(self.craters.crater_id))
+
+
+def test_a_tight_prior_identifies_by_projection_skipping_cid_and_a_loose_one_runs_cid(monkeypatch):
+    import stella.locate as locate_module
+    from stella.locate import LocateConfig, prior_spread_px
+
+    scene = make_scene(11, off_nadir_deg=40.0, n_craters=70)
+    craters = scene_catalogue(scene, seed=11)
+    rng = np.random.default_rng(11)
+    detections, _, source = simulate_detections(scene.ellipses, scene.camera,
+                                                DetectionNoise(noise_px=1.0, outlier_fraction=0.5, miss_fraction=0.1),
+                                                rng)
+    index = _WholeCatalogue(craters)
+    calls = []
+    real_identify = locate_module.identify_craters
+    monkeypatch.setattr(locate_module, "identify_craters", lambda *a, **k: calls.append(1) or real_identify(*a, **k))
+
+    tight = draw_prior(scene.position_moon, scene.R_moon_from_cam, 300.0, 0.005, rng)
+    assert prior_spread_px(tight, scene.camera) < LocateConfig().projection_max_spread_px
+    fast = locate_image(detections, tight, index, scene.camera)
+    assert fast.ok and not calls, "a tight prior needs no CID search"
+    assert np.linalg.norm(fast.position_moon - scene.position_moon) < 150.0
+    matched = source[fast.matches[:, 0]]
+    assert np.mean(matched == fast.matches[:, 1]) > 0.95  # projection matches are the true craters
+    assert 0.0 <= fast.cid_runtime_s <= fast.runtime_s
+
+    loose = draw_prior(scene.position_moon, scene.R_moon_from_cam, 11_000.0, 0.02, rng)
+    assert prior_spread_px(loose, scene.camera) > LocateConfig().projection_max_spread_px
+    slow = locate_image(detections, loose, index, scene.camera)
+    assert slow.ok and calls == [1]
+    assert np.linalg.norm(slow.position_moon - fast.position_moon) < 150.0
+    off = locate_image(detections, tight, index, scene.camera, LocateConfig(projection_max_spread_px=0.0))
+    assert off.ok and calls == [1, 1]
+
+
+def test_a_tight_prior_in_the_wrong_place_gives_no_projection_pose_so_cid_decides():
+    from stella.locate import LocateConfig, _identify_by_projection
+    from stella.types import PosePrior
+
+    scene = make_scene(12, off_nadir_deg=30.0, n_craters=60)
+    craters = scene_catalogue(scene, seed=12)
+    right = PosePrior(scene.position_moon + np.array([150.0, -100.0, 50.0]), scene.R_moon_from_cam, 300.0, 0.005)
+    wrong = PosePrior(scene.position_moon + np.array([6000.0, -4000.0, 0.0]), scene.R_moon_from_cam, 300.0, 0.005)
+    found = _identify_by_projection(scene.ellipses, craters, right, scene.camera, LocateConfig())
+    assert found is not None and found[1].n_inliers >= 50
+    assert _identify_by_projection(scene.ellipses, craters, wrong, scene.camera, LocateConfig()) is None

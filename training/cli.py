@@ -26,6 +26,7 @@ from stella.cli_support import make_main
 from stella.errors import InputError
 from stella.io import check_output_outside_inputs, check_writable
 from stella.io.runner import check_runner_options
+from training.adapt import adapt_checkpoint, image_files, load_adapt_config
 from training.checkpoint import export_with_card
 from training.config import load_train_config
 from training.data import dataset_inputs
@@ -175,6 +176,33 @@ def export_command(
         check_output_outside_inputs(card_path, inputs, flag="--out (its model card NAME.md)")
     for path in export_with_card(checkpoint, out, card=card, test_metrics=test_metrics or []):
         typer.echo(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)" if path == out else f"wrote {path}")
+
+
+@app.command("adapt")
+def adapt_command(
+    checkpoint: Path = checkpoint_option("the detector trained on renders, e.g. checkpoints/cda_cpu.pt"),
+    images: Path = typer.Option(..., "--images", help="Folder of the mission's own unlabelled images (JPEG, "
+                                                      "8/16-bit PNG or TIFF, any size)."),
+    dataset: Path = dataset_option("the render dataset mixed in (its train and val splits)"),
+    out: Path = out_option("file", "the adapted checkpoint (work folder OUT.adapt/ beside it, resumable)"),
+    config: Optional[Path] = config_option("adaptation settings (training.adapt.AdaptConfig fields)"),
+    overrides: List[str] = set_option(),
+    device: str = device_option("where the network runs: cpu or cuda"),
+    progress: bool = progress_option(),
+) -> None:
+    """Self-training on unlabelled images: confident detections become labels, mixed with the renders."""
+    _check_run_flags(device)
+    check_writable(out, "--out", "file")
+    inputs = {"--checkpoint": checkpoint, **dataset_inputs(dataset),
+              **{f"--images ({p.name})": p for p in image_files(images)}}
+    check_output_outside_inputs(out, inputs, flag="--out")
+    resolved = load_adapt_config(config, overrides or ())
+    summary = adapt_checkpoint(checkpoint, images, dataset, out, resolved, device=device, progress=progress,
+                               echo=typer.echo)
+    best = summary["best"]
+    line = (f"; best epoch on the validation renders: precision {best['precision']:.3f}, recall {best['recall']:.3f}, "
+            f"F1 {best['f1']:.3f} at {best['threshold']:.2f}") if best else ""
+    typer.echo(f"adapted on {summary['pseudo_labels']} pseudo-labels{line} -> {out}")
 
 
 main = make_main(app)

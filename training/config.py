@@ -93,6 +93,36 @@ class AugmentConfig:
     brightness_contrast_p: float = bounded(0.8, ge=0, le=1)
     hflip_p: float = bounded(0.5, ge=0, le=1)
     vflip_p: float = bounded(0.5, ge=0, le=1)
+    #: One of the 8 rotations by multiples of 90 deg and reflections, uniformly (the Sun may light a real
+    #: image from any side). The defaults below keep the paper's augmentation (all off).
+    dihedral_p: float = bounded(0.0, ge=0, le=1)
+    #: Gamma drawn in [lo, hi] (grey ** gamma), with probability ``gamma_p``.
+    gamma_range: tuple[float, float] = bounded((1.0, 1.0), gt=0, le=10)
+    gamma_p: float = bounded(0.0, ge=0, le=1)
+    #: Gaussian blur, sigma drawn in [0.3 px, max] (optics and motion smear of other cameras).
+    blur_sigma_max_px: float = bounded(1.0, gt=0.3, le=10)
+    blur_p: float = bounded(0.0, ge=0, le=1)
+    #: Unsharp masking of strength drawn in [0.1, ``sharpen_alpha_max``] (sharpened archive products).
+    sharpen_alpha_max: float = bounded(0.4, gt=0.1, le=1)
+    sharpen_p: float = bounded(0.0, ge=0, le=1)
+    #: Additive Gaussian noise, standard deviation drawn in [0, max] (fraction of full scale).
+    noise_std_max: float = bounded(0.03, gt=0, le=0.5)
+    noise_p: float = bounded(0.0, ge=0, le=1)
+    #: JPEG re-encoding at a quality drawn in [min, 95] (browse products and web mosaics).
+    jpeg_quality_min: int = bounded(40, ge=1, le=95)
+    jpeg_p: float = bounded(0.0, ge=0, le=1)
+    #: Scale jitter: a crop window of ``crop_px / s`` px resampled to ``crop_px``, s log-uniform in
+    #: [lo, hi] (s > 1 enlarges craters); needs ``data.crop_px``. (1, 1): no jitter.
+    scale_range: tuple[float, float] = bounded((1.0, 1.0), gt=0.1, le=10)
+    #: After scale jitter, craters whose box is below this many px on its longer side are dropped
+    #: (too small to be seen; 0 keeps every crater).
+    min_box_px: float = bounded(0.0, ge=0, le=64)
+
+    def validate(self) -> None:
+        for name in ("gamma_range", "scale_range"):
+            lo, hi = getattr(self, name) if len(getattr(self, name)) == 2 else (None, None)
+            if lo is None or lo > hi:
+                raise _bad(f"augment.{name}", list(getattr(self, name)), "needs [lo, hi] with lo <= hi")
 
 
 @dataclass(frozen=True)
@@ -141,6 +171,9 @@ class TrainConfig:
     threads: int | None = bounded(None, ge=1)
     #: Mixed precision on CUDA (ignored on the CPU).
     amp: bool = True
+    #: Start from this checkpoint's weights (fine-tuning; its network must be this config's model)
+    #: instead of ImageNet's; null: ``model.pretrained`` decides.
+    init_checkpoint: str | None = None
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
@@ -148,6 +181,8 @@ class TrainConfig:
     eval: EvalConfig = field(default_factory=EvalConfig)
 
     def validate(self) -> None:
+        if tuple(self.augment.scale_range) != (1.0, 1.0) and self.data.crop_px is None:
+            raise _bad("augment.scale_range", list(self.augment.scale_range), "scale jitter needs data.crop_px")
         late = [m for m in self.optim.milestones if m > self.epochs]
         if late:
             raise _bad("optim.milestones", list(self.optim.milestones), f"epoch {late[0]} is past epochs ({self.epochs})")

@@ -23,7 +23,7 @@ from stella.errors import InputError
 from stella.io.dataset import Dataset
 from stella.io.png import check_image_file
 from training.config import AugmentConfig, DataConfig
-from training.transforms import augment, boxes_from_masks, build_augmentation
+from training.transforms import augment, boxes_from_masks, build_augmentation, scale_jitter
 
 
 def image_size(path: str | Path, data: bytes | None = None) -> tuple[int, int]:
@@ -349,7 +349,10 @@ class CraterDataset(torch.utils.data.Dataset):
         self.seed = int(seed)
         self.epoch = 0
         self.annotations = annotations_by_image(dataset)
+        self._patches: dict[int, list[tuple[int, int, np.ndarray, int]]] = {}
         self.transform = build_augmentation(augment_config) if augment_config is not None else None
+        self.scale_range = (1.0, 1.0) if augment_config is None else tuple(map(float, augment_config.scale_range))
+        self.min_box_px = 0.0 if augment_config is None else float(augment_config.min_box_px)
 
     def set_epoch(self, epoch: int) -> None:
         """Set the epoch that seeds the crops and augmentation of the samples that follow.
@@ -376,18 +379,28 @@ class CraterDataset(torch.utils.data.Dataset):
                 raise InputError(f"{path}: size {width}x{height} px, but its crater masks in "
                                  f"{self.dataset.annotations_path} are {mask_w}x{mask_h} px")
         crop = self.data.crop_px
-        if crop is not None and (crop < height or crop < width):
-            ch, cw = min(crop, height), min(crop, width)
+        window = crop
+        if crop is not None and self.scale_range != (1.0, 1.0):
+            # scale jitter: a window of crop / s px, resampled to crop px below (s log-uniform)
+            s = float(np.exp(rng.uniform(np.log(self.scale_range[0]), np.log(self.scale_range[1]))))
+            window = max(8, min(int(round(crop / s)), height, width))
+        if window is not None and (window < height or window < width):
+            ch, cw = min(window, height), min(window, width)
             y0 = int(rng.integers(0, height - ch + 1))
             x0 = int(rng.integers(0, width - cw + 1))
         else:
             y0, x0, ch, cw = 0, 0, height, width
         image = image[y0:y0 + ch, x0:x0 + cw]
         masks = self._crop_masks(image_id, x0, y0, cw, ch)
+        if window != crop and ch == cw:
+            image, masks = scale_jitter(image, masks, crop)
+            ch = cw = crop
         if self.transform is not None:
             image, masks = augment(self.transform, image, masks, seed)
         boxes = boxes_from_masks(masks)
         keep = (boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1])
+        if self.min_box_px > 0:
+            keep &= np.maximum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1]) >= self.min_box_px
         masks, boxes = masks[keep], boxes[keep]
         target = {"boxes": torch.from_numpy(boxes).reshape(-1, 4),
                   "labels": torch.ones(boxes.shape[0], dtype=torch.int64),
@@ -395,21 +408,44 @@ class CraterDataset(torch.utils.data.Dataset):
                   "image_id": image_id}
         return image_to_tensor(image), target
 
+    def _mask_patches(self, image_id: int) -> list[tuple[int, int, np.ndarray, int]]:
+        """Each crater mask of an image as ``(row0, col0, patch, pixels)``: its tight patch, decoded once.
+
+        A moon-world render holds hundreds of craters; decoding every full-size mask for every
+        crop dominated a CPU step, so each image's masks are decoded on first use and kept as
+        the patches their pixels span (a few MB per image).
+        """
+        patches = self._patches.get(image_id)
+        if patches is None:
+            patches = []
+            for ann in self.annotations.get(image_id, []):
+                full = decode_rle(ann["segmentation"])
+                rows = np.flatnonzero(full.any(axis=1))
+                if rows.size == 0:
+                    continue
+                cols = np.flatnonzero(full.any(axis=0))
+                patch = np.ascontiguousarray(full[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1], dtype=np.uint8)
+                patches.append((int(rows[0]), int(cols[0]), patch, int(patch.sum())))
+            self._patches[image_id] = patches
+        return patches
+
     def _crop_masks(self, image_id: int, x0: int, y0: int, width: int, height: int) -> np.ndarray:
         kept = []
-        for ann in self.annotations.get(image_id, []):
-            bx, by, bw, bh = ann["bbox"]
-            if bx >= x0 + width or by >= y0 + height or bx + bw <= x0 or by + bh <= y0:
+        for r0, c0, patch, total in self._mask_patches(image_id):
+            ph, pw = patch.shape
+            top, left = max(r0, y0), max(c0, x0)
+            bottom, right = min(r0 + ph, y0 + height), min(c0 + pw, x0 + width)
+            if bottom <= top or right <= left:
                 continue
-            full = decode_rle(ann["segmentation"])
-            total = int(full.sum())
-            part = full[y0:y0 + height, x0:x0 + width]
-            if total == 0 or part.sum() < self.data.min_visible_fraction * total:
+            inside = patch[top - r0:bottom - r0, left - c0:right - c0]
+            if inside.sum() < self.data.min_visible_fraction * total:
                 continue
-            kept.append(np.ascontiguousarray(part))
+            mask = np.zeros((height, width), dtype=np.uint8)
+            mask[top - y0:bottom - y0, left - x0:right - x0] = inside
+            kept.append(mask)
         if not kept:
             return np.zeros((0, height, width), dtype=np.uint8)
-        return np.stack(kept).astype(np.uint8)
+        return np.stack(kept)
 
 
 def collate(batch: list) -> tuple[list, list]:

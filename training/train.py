@@ -31,6 +31,7 @@ from training.checkpoint import (
     load_checkpoint,
     make_checkpoint,
     save_checkpoint,
+    validate_checkpoint,
 )
 from training.config import TrainConfig
 from training.data import CraterDataset, annotations_by_image, check_images, collate, ground_truth_rles, load_image
@@ -162,6 +163,28 @@ def _write_json(path: Path, obj) -> None:
         atomic_write_json(path, obj)
 
 
+def init_weights(model: torch.nn.Module, path: str | Path) -> None:
+    """Load a checkpoint's network weights into ``model`` (``init_checkpoint``: fine-tuning).
+
+    Parameters
+    ----------
+    model : torch.nn.Module
+        The detector built from this run's config.
+    path : str or pathlib.Path
+        The checkpoint (loaded with ``weights_only=True`` and checked field by field).
+
+    Raises
+    ------
+    stella.errors.InputError
+        When the file is no checkpoint or its network is not this config's model.
+    """
+    checkpoint = load_checkpoint(path)
+    validate_checkpoint(checkpoint, path)
+    state = {k: v.float() if v.is_floating_point() else v for k, v in checkpoint["model"].items()}
+    check_state_fits(state, model, path)
+    model.load_state_dict(state)
+
+
 def train_cda(dataset_dir: str | Path, out_dir: str | Path, config: TrainConfig, resume: bool = False,
               device: str = "cpu", progress: bool = True) -> TrainResult:
     """Train the crater Mask R-CNN on a dataset folder; checkpoints and logs go to ``out_dir``.
@@ -211,7 +234,10 @@ def train_cda(dataset_dir: str | Path, out_dir: str | Path, config: TrainConfig,
     dataset_hash = dataset.manifest_hash()
     annotations_hash = sha256_file(dataset.annotations_path)
     size = dataset.camera.height_px if config.data.crop_px is None else config.data.crop_px
-    model = build_model(config.model, image_size_px=size).to(torch_device)
+    model = build_model(config.model, image_size_px=size)
+    if config.init_checkpoint is not None and not resume:
+        init_weights(model, config.init_checkpoint)
+    model = model.to(torch_device)
     params = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.SGD(params, lr=config.optim.lr, momentum=config.optim.momentum,
                                 weight_decay=config.optim.weight_decay)

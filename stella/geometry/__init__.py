@@ -20,11 +20,13 @@ from stella.geometry.conics import (
     crater_rim_conic,
     disc_to_image_homography,
     dual_conic_to_ellipse,
+    ellipse_bbox_px,
     ellipse_to_conic,
     ellipses_in_image,
     fit_conic,
     local_enu_frame,
     project_craters,
+    rasterize_ellipse,
     rim_points_moon,
 )
 from stella.geometry.constants import MOON_RADIUS_M

@@ -19,6 +19,7 @@ inverse and reads the ellipse off directly: the dual of an ellipse with centre `
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 
@@ -433,3 +434,54 @@ def project_craters(centres_moon: np.ndarray, a_m, b_m, theta_rad, position_moon
     visible = reason == VISIBLE
     ellipses = np.where(visible[:, None], ellipses, np.nan)
     return ProjectedCraters(ellipses=ellipses, visible=visible, reason=reason)
+
+
+def ellipse_bbox_px(ellipse: np.ndarray) -> tuple[float, float, float, float]:
+    """Axis-aligned extent (x_min, x_max, y_min, y_max) of an ellipse, pixels.
+
+    Parameters
+    ----------
+    ellipse : numpy.ndarray of shape (5,)
+        Image ellipse ``[x_px, y_px, a_px, b_px, theta_rad]``.
+
+    Returns
+    -------
+    x_min, x_max, y_min, y_max : float
+        The extent, px.
+    """
+    x, y, a, b, t = (float(v) for v in ellipse)
+    hx = math.sqrt((a * math.cos(t)) ** 2 + (b * math.sin(t)) ** 2)
+    hy = math.sqrt((a * math.sin(t)) ** 2 + (b * math.cos(t)) ** 2)
+    return x - hx, x + hx, y - hy, y + hy
+
+
+def rasterize_ellipse(ellipse: np.ndarray, width_px: int, height_px: int) -> np.ndarray:
+    """Binary mask (H, W) uint8 of the pixels whose centres (integer coordinates) lie inside the ellipse.
+
+    The array is column-major (Fortran order), the layout COCO's RLE encoder reads, so encoding
+    needs no full-frame copy; only the ellipse's bounding box is evaluated.
+
+    Parameters
+    ----------
+    ellipse : numpy.ndarray of shape (5,)
+        Image ellipse ``[x_px, y_px, a_px, b_px, theta_rad]``.
+    width_px, height_px : int
+        Image size W and H, px.
+
+    Returns
+    -------
+    mask : numpy.ndarray of shape (H, W), uint8
+        1 inside the ellipse, 0 elsewhere; Fortran order.
+    """
+    mask = np.zeros((height_px, width_px), dtype=np.uint8, order="F")
+    x0, x1, y0, y1 = ellipse_bbox_px(ellipse)
+    c0, c1 = max(int(math.ceil(x0)), 0), min(int(math.floor(x1)), width_px - 1)
+    r0, r1 = max(int(math.ceil(y0)), 0), min(int(math.floor(y1)), height_px - 1)
+    if c1 < c0 or r1 < r0:
+        return mask
+    A = ellipse_to_conic(np.asarray(ellipse, dtype=float))
+    u = np.arange(c0, c1 + 1, dtype=float)[None, :]
+    v = np.arange(r0, r1 + 1, dtype=float)[:, None]
+    q = (A[0, 0] * u * u + 2 * A[0, 1] * u * v + A[1, 1] * v * v + 2 * A[0, 2] * u + 2 * A[1, 2] * v + A[2, 2])
+    mask[r0:r1 + 1, c0:c1 + 1] = q < 0
+    return mask

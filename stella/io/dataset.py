@@ -127,19 +127,23 @@ class Dataset:
 
     @functools.cached_property
     def split(self) -> dict[str, list[int]]:
-        """``split.json``: image ids per split; ids must be poses of the dataset."""
+        """``split.json``: image ids per split; ids must be poses of the dataset (or, in a folder of
+        images without poses such as ``train adapt``'s, images of its ``annotations.json``)."""
         path = self.require("split.json")
         data = read_json(path)
         if not isinstance(data, dict):
             raise InputError(f"{path}: expected an object with keys {', '.join(SPLITS)}")
-        known = set(self.poses.image_id.tolist())
+        posed = (self.root / "poses.parquet").is_file() or not self.annotations_path.is_file()
+        known = set(self.poses.image_id.tolist()) if posed else {
+            int(im["id"]) for im in self.annotations.get("images", [])}
+        where = "has no pose in poses.parquet" if posed else "is no image of annotations.json"
         out: dict[str, list[int]] = {}
         for name, ids in data.items():
             if not isinstance(ids, list) or not all(isinstance(i, int) and not isinstance(i, bool) for i in ids):
                 raise InputError(f"{path}: field '{name}': expected a list of integer image ids")
             unknown = [i for i in ids if i not in known]
             if unknown:
-                raise InputError(f"{path}: field '{name}', value {unknown[0]}: image id has no pose in poses.parquet")
+                raise InputError(f"{path}: field '{name}', value {unknown[0]}: image id {where}")
             out[str(name)] = [int(i) for i in ids]
         return out
 

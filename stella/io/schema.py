@@ -244,7 +244,8 @@ _ESTIMATE_COLUMNS = (_i("image_id"), Column("method", "string"), Column("status"
                      _f("runtime_s", low=0.0, nan=True, required=False))
 #: Per-pose 1-sigma uncertainties of the MAP PnC (issue 14): optional, NaN where no pose.
 _ESTIMATE_SIGMAS = (_f("sigma_pos_m", low=0.0, nan=True, required=False),
-                    _f("sigma_att_deg", low=0.0, nan=True, required=False))
+                    _f("sigma_att_deg", low=0.0, nan=True, required=False),
+                    _f("cid_runtime_s", low=0.0, nan=True, required=False))
 
 ESTIMATES = TableSchema("estimates", "estimates.parquet", (*_ESTIMATE_COLUMNS, *_ESTIMATE_SIGMAS),
                         unique=("image_id", "method"), checks=(*_ok_has_position(), _finite_unit_quaternion()))

@@ -178,6 +178,33 @@ def test_random_poses_follow_the_cresent_plus_recipe():
     assert again.equals(table)
 
 
+def test_a_multi_scale_sampler_draws_altitudes_log_uniformly_in_its_range_and_leaves_the_rest_as_before():
+    angles = (0.0, 20.0, 40.0, 60.0)  # 65 deg misses the Moon from 200 km (its limb is 63.7 deg off nadir)
+    fixed = RandomPoseConfig(off_nadir_deg=angles)
+    ranged = RandomPoseConfig(off_nadir_deg=angles, altitude_range_km=(30.0, 200.0))
+    table = sample_random_poses(ranged, 400, np.random.default_rng(1))
+    poses = poses_from_table(table)
+    altitude = np.linalg.norm(poses.position_moon, axis=1) - MOON_RADIUS_M
+    np.testing.assert_allclose(table["altitude_m"].to_numpy(), altitude, rtol=1e-9)
+    assert altitude.min() >= 30e3 and altitude.max() <= 200e3
+    # log-uniform: each half of the log range holds about half the poses (30-77.5 km and 77.5-200 km)
+    lower = np.mean(altitude < np.sqrt(30e3 * 200e3))
+    assert 0.42 < lower < 0.58
+    # the other draws are those of the fixed-altitude sampler: same headings, places, Sun
+    base = sample_random_poses(fixed, 400, np.random.default_rng(1))
+    np.testing.assert_allclose(table["solar_angle_deg"].to_numpy(), base["solar_angle_deg"].to_numpy())
+    up = poses.position_moon / np.linalg.norm(poses.position_moon, axis=1, keepdims=True)
+    base_pos = poses_from_table(base).position_moon
+    np.testing.assert_allclose(up, base_pos / np.linalg.norm(base_pos, axis=1, keepdims=True), atol=1e-12)
+
+
+def test_a_reversed_altitude_range_is_refused_naming_the_field(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("poses:\n  random:\n    altitude_range_km: [200, 30]\n")
+    with pytest.raises(InputError, match=r"bad.yaml: field 'poses.random.altitude_range_km', value \[200.0, 30.0\]"):
+        load_dataset_config(bad)
+
+
 def test_random_pose_et_is_the_ephemeris_time_of_its_utc_stamp(smoke):
     # docs/conventions.md "Time": et_s is SPICE ET (TDB s past J2000) of epoch_utc, through the pool's
     # leap seconds (2025: ET - UTC = 69.184 s + the TDB - TT term, < 2 ms).

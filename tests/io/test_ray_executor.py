@@ -48,7 +48,7 @@ def test_ray_renders_masks_and_locates_a_smoke_dataset_like_the_process_pool(tmp
         a, b = (tmp_path / "process" / name).read_bytes(), (tmp_path / "ray" / name).read_bytes()
         assert a == b, name
     # Estimates: identical except the measured run times.
-    a, b = (pq.read_table(tmp_path / run / "est.parquet").drop_columns(["runtime_s"]) for run in ("process", "ray"))
+    a, b = (pq.read_table(tmp_path / run / "est.parquet").drop_columns(["runtime_s", "cid_runtime_s"]) for run in ("process", "ray"))
     assert repr(a.to_pydict()) == repr(b.to_pydict())  # NaN where no pose, so compare the text
     assert pq.read_table(tmp_path / "ray" / "gt_ellipses.parquet").num_rows > 0
     assert a.num_rows == 3
@@ -68,8 +68,8 @@ def test_ray_carries_stella_evaluate_with_the_same_results_as_the_process_pool(t
                                   executor=executor, progress=False, echo=lambda _: None)
     import pyarrow.parquet as pq
 
-    a, b = (pq.read_table(tmp_path / run / "estimates.parquet").drop_columns(["runtime_s"]) for run in ("process", "ray"))
+    a, b = (pq.read_table(tmp_path / run / "estimates.parquet").drop_columns(["runtime_s", "cid_runtime_s"]) for run in ("process", "ray"))
     assert a.num_rows == 4 * 9  # core and core-3..10 for each image
     assert repr(a.to_pydict()) == repr(b.to_pydict())
-    strip = {m: {k: v for k, v in values.items() if k != "runtime_s"} for m, values in runs["process"].metrics.items()}
-    assert strip == {m: {k: v for k, v in values.items() if k != "runtime_s"} for m, values in runs["ray"].metrics.items()}
+    strip = {m: {k: v for k, v in values.items() if k not in ("runtime_s", "cid_runtime_s")} for m, values in runs["process"].metrics.items()}
+    assert strip == {m: {k: v for k, v in values.items() if k not in ("runtime_s", "cid_runtime_s")} for m, values in runs["ray"].metrics.items()}

@@ -134,3 +134,95 @@ def test_an_image_without_craters_trains_with_a_finite_loss(dataset_with_an_empt
     assert losses["loss_classifier"] > 0 and losses["loss_objectness"] > 0  # negatives still teach
     assert losses["loss_box_reg"] == 0.0 and losses["loss_rpn_box_reg"] == 0.0 and losses["loss_mask"] == 0.0
     assert not torch.equal(before, model.roi_heads.box_predictor.cls_score.weight)  # the step happened
+
+
+# -- augmentation for real images: the 8 rotations/reflections, photometric steps, scale jitter -----------
+
+def test_the_default_augmentation_is_the_papers_three_steps_and_the_extra_steps_join_when_asked():
+    assert [type(t).__name__ for t in build_augmentation(AugmentConfig())] == [
+        "RandomBrightnessContrast", "HorizontalFlip", "VerticalFlip"]
+    extra = AugmentConfig(hflip_p=0.0, vflip_p=0.0, dihedral_p=1.0, gamma_p=0.5, blur_p=0.3, sharpen_p=0.3,
+                          noise_p=0.4, jpeg_p=0.3)
+    assert [type(t).__name__ for t in build_augmentation(extra)] == [
+        "RandomBrightnessContrast", "D4", "RandomGamma", "GaussianBlur", "Sharpen", "GaussNoise",
+        "ImageCompression"]
+
+
+def test_the_dihedral_step_reaches_all_8_rotations_and_reflections_and_moves_the_masks_with_the_image():
+    image, masks = masks_and_image()
+    square, square_masks = image[:, :H], masks[:, :, :H]  # the 90 deg rotations need a square image
+    transform = build_augmentation(AugmentConfig(brightness_contrast_p=0.0, hflip_p=0.0, vflip_p=0.0,
+                                                 dihedral_p=1.0))
+    group = {}
+    for k in range(4):
+        for flip in (False, True):
+            g = np.rot90(square, k)
+            group[(k, flip)] = g[:, ::-1] if flip else g
+    seen = set()
+    for seed in range(64):
+        out, out_masks = augment(transform, square, square_masks, seed=seed)
+        hits = [key for key, g in group.items() if np.array_equal(out, g)]
+        assert len(hits) == 1, "every output is one element of the group"
+        k, flip = hits[0]
+        expected = np.rot90(square_masks, k, axes=(1, 2))
+        np.testing.assert_array_equal(out_masks, expected[:, :, ::-1] if flip else expected)
+        seen.add(hits[0])
+    assert len(seen) == 8
+
+
+def test_photometric_steps_change_grey_levels_only_and_keep_them_in_0_1():
+    image, masks = masks_and_image()
+    transform = build_augmentation(AugmentConfig(brightness_contrast_p=0.0, hflip_p=0.0, vflip_p=0.0,
+                                                 gamma_range=(0.5, 2.0), gamma_p=1.0, blur_p=1.0, noise_p=1.0,
+                                                 jpeg_p=1.0))
+    out, out_masks = augment(transform, image, masks, seed=5)
+    np.testing.assert_array_equal(out_masks, masks)
+    assert out.shape == image.shape and out.min() >= 0.0 and out.max() <= 1.0
+    assert np.abs(out - image).mean() > 0.01
+
+
+def test_scale_jitter_resamples_a_window_and_its_masks_so_a_crater_keeps_its_place_and_scales_with_it():
+    from training.transforms import scale_jitter
+
+    size = 40
+    ellipse = np.array([[20.0, 24.0, 12.0, 8.0, 0.3]])  # in an 80 px window
+    masks = np.stack([rasterize_ellipse(e, 80, 80) for e in ellipse]).astype(np.uint8)
+    image = masks[0].astype(np.float32)
+    small, small_masks = scale_jitter(image, masks, size)
+    assert small.shape == (size, size) and small_masks.shape == (1, size, size)
+    fitted = ellipse_from_mask(small_masks[0])
+    # Pixel centres map as x' = (x + 0.5) / 2 - 0.5 when 80 px become 40.
+    np.testing.assert_allclose(fitted[:2], (ellipse[0, :2] + 0.5) / 2 - 0.5, atol=0.35)
+    np.testing.assert_allclose(fitted[2:4], ellipse[0, 2:4] / 2, atol=0.5)
+    big, big_masks = scale_jitter(image[:20, :20], masks[:, :20, :20], size)
+    assert big.shape == (size, size) and big_masks[0].sum() > 3.5 * masks[0, :20, :20].sum()
+
+
+def test_a_scale_jittered_sample_is_the_crop_size_and_its_boxes_follow_its_masks(smoke_dataset):
+    dataset = Dataset(smoke_dataset)
+    config = AugmentConfig(brightness_contrast_p=0.0, hflip_p=0.0, vflip_p=0.0, scale_range=(0.5, 2.0),
+                           min_box_px=4.0)
+    samples = CraterDataset(dataset, "train", DataConfig(crop_px=96), config, seed=0)
+    sizes = []
+    for index in range(6):
+        image, target = samples[index]
+        assert image.shape[-2:] == (96, 96) and target["masks"].shape[-2:] == (96, 96)
+        boxes = target["boxes"].numpy()
+        np.testing.assert_array_equal(boxes, boxes_from_masks(target["masks"].numpy()))
+        if len(boxes):
+            assert (np.maximum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1]) >= 4.0).all()
+            sizes.append(float(np.median(boxes[:, 2] - boxes[:, 0])))
+    plain = CraterDataset(dataset, "train", DataConfig(crop_px=96), None, seed=0)
+    again = CraterDataset(dataset, "train", DataConfig(crop_px=96), config, seed=0)
+    torch.testing.assert_close(again[0][0], samples[0][0])  # reproducible by seed
+    assert len(set(np.round(sizes, 1))) > 1 and plain[0][0].shape == samples[0][0].shape
+
+
+def test_scale_jitter_without_crops_and_reversed_ranges_are_refused():
+    from stella.errors import ConfigError
+    from training.config import load_train_config
+
+    with pytest.raises(ConfigError, match="scale jitter needs data.crop_px"):
+        load_train_config(None, ["augment.scale_range=[0.5, 2.0]"])
+    with pytest.raises(ConfigError, match=r"augment.gamma_range.*lo <= hi"):
+        load_train_config(None, ["augment.gamma_range=[2.0, 0.5]"])

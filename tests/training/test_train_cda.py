@@ -92,3 +92,24 @@ def test_two_process_gloo_torchrun_on_the_smoke_dataset_finishes(smoke_dataset, 
     assert manifest["world_size"] == 2
     # 7 training images over 2 ranks: 3 samples each, batches of 2 -> 2 steps per rank
     assert manifest["counts"]["samples_per_epoch"] == 7
+
+
+def test_init_checkpoint_starts_a_run_from_that_checkpoints_weights_and_refuses_another_network(smoke_run, tmp_path):
+    from stella.errors import InputError
+    from training.checkpoint import load_checkpoint
+    from training.config import load_train_config
+    from training.model import build_model
+    from training.train import init_weights
+
+    best = smoke_run / "best.pt"
+    config = load_train_config(SMOKE_CONFIG, [f"init_checkpoint={best}"])
+    assert config.init_checkpoint == str(best)
+    model = build_model(config.model, image_size_px=128)
+    weights = load_checkpoint(best)["model"]
+    name = "roi_heads.box_predictor.cls_score.weight"
+    assert not torch.equal(model.state_dict()[name], weights[name].float())
+    init_weights(model, best)
+    torch.testing.assert_close(model.state_dict()[name], weights[name].float())
+    other = build_model(load_train_config(SMOKE_CONFIG, ["model.fpn_channels=32"]).model, image_size_px=128)
+    with pytest.raises(InputError, match=r"best.pt: field 'model\..*do not fit the network"):
+        init_weights(other, best)
