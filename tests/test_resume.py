@@ -214,7 +214,8 @@ def test_kill_9_of_a_two_worker_locate_leaves_no_worker_and_the_rerun_equals_an_
     _in_process("stella", argv[3:] + ["--out", str(killed)])  # the resume
     whole = tmp_path / "whole.parquet"
     _in_process("stella", argv[3:] + ["--out", str(whole)])   # an uninterrupted run
-    a, b = pq.read_table(killed).drop_columns(["runtime_s", "cid_runtime_s"]), pq.read_table(whole).drop_columns(["runtime_s", "cid_runtime_s"])
+    timings = ["runtime_s", "cid_runtime_s"]
+    a, b = pq.read_table(killed).drop_columns(timings), pq.read_table(whole).drop_columns(timings)
     assert a.num_rows == b.num_rows > 0 and a.column_names == b.column_names
     for name in a.column_names:
         x, y = a[name].to_numpy(zero_copy_only=False), b[name].to_numpy(zero_copy_only=False)

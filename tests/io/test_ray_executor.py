@@ -68,8 +68,9 @@ def test_ray_carries_stella_evaluate_with_the_same_results_as_the_process_pool(t
                                   executor=executor, progress=False, echo=lambda _: None)
     import pyarrow.parquet as pq
 
-    a, b = (pq.read_table(tmp_path / run / "estimates.parquet").drop_columns(["runtime_s", "cid_runtime_s"]) for run in ("process", "ray"))
+    timings = ["runtime_s", "cid_runtime_s"]
+    a, b = (pq.read_table(tmp_path / run / "estimates.parquet").drop_columns(timings) for run in ("process", "ray"))
     assert a.num_rows == 4 * 9  # core and core-3..10 for each image
     assert repr(a.to_pydict()) == repr(b.to_pydict())
-    strip = {m: {k: v for k, v in values.items() if k not in ("runtime_s", "cid_runtime_s")} for m, values in runs["process"].metrics.items()}
-    assert strip == {m: {k: v for k, v in values.items() if k not in ("runtime_s", "cid_runtime_s")} for m, values in runs["ray"].metrics.items()}
+    strip = {m: {k: v for k, v in values.items() if k not in timings} for m, values in runs["process"].metrics.items()}
+    assert strip == {m: {k: v for k, v in values.items() if k not in timings} for m, values in runs["ray"].metrics.items()}
