@@ -25,17 +25,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def world_overrides(world: str) -> list[str]:
-    """``--set`` values that render and label a test set in ``world`` (``legacy``: the configs as they are)."""
-    if world == "legacy":
-        return ["render.world=legacy", "masks.world=legacy"]
-    from datagen.render import MOON_RENDER_SETTINGS
-
-    return [f"render.{key}={value}" for key, value in MOON_RENDER_SETTINGS.items()] + ["masks.world=moon"]
-
-
 def build(name: str, out_dir: Path, images: int, workers: int, world: str = "legacy") -> Path:
-    from datagen.dataset import build_dataset, load_dataset_config
+    from datagen.dataset import build_dataset, load_dataset_config, world_overrides
 
     folder = out_dir / (name if world == "legacy" else f"{name}_{world}")
     if (folder / "manifest.json").is_file() and (folder / "annotations.json").is_file():

@@ -36,7 +36,7 @@ from datagen.config import CameraConfig, load_orbit_config
 from datagen.masks import MaskConfig, read_catalogue_craters, write_ground_truth
 from datagen.orbit import run_orbit
 from datagen.random_poses import RandomPoseConfig, sample_random_poses
-from datagen.render import RenderConfig, render_poses
+from datagen.render import MOON_RENDER_SETTINGS, RenderConfig, render_poses
 from datagen.terrain_sampling import load_terrain
 from stella.config import bounded, from_mapping, load_config, merge, parse_overrides, read_yaml_file, to_mapping
 from stella.errors import ConfigError, InputError
@@ -116,6 +116,27 @@ def _resolve(path: str | None, base: Path | None) -> str | None:
     if not p.is_absolute() and base is not None:
         p = base / p
     return str(p.resolve())
+
+
+def world_overrides(world: str) -> list[str]:
+    """``--set`` values that render and label a dataset config in ``world`` (docs/world.md).
+
+    Parameters
+    ----------
+    world : str
+        ``legacy`` (the config as it is: nothing to set) or ``moon`` (the moon world's render
+        settings, :data:`datagen.render.MOON_RENDER_SETTINGS`, and its labels, ``masks.world``).
+
+    Returns
+    -------
+    overrides : list of str
+        ``dotted.key=value`` strings for :func:`load_dataset_config`.
+    """
+    if world == "legacy":
+        return []
+    if world != "moon":
+        raise ConfigError(f"field 'world', value {world!r}: must be legacy or moon")
+    return [f"render.{key}={value}" for key, value in MOON_RENDER_SETTINGS.items()] + ["masks.world=moon"]
 
 
 def load_dataset_config(path: str | Path | None, overrides: Sequence[str] = ()) -> DatasetConfig:

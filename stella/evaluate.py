@@ -104,6 +104,10 @@ class EvaluateConfig:
     #: (positions predicted by STELLA-OD from the earlier images' fixes; ``stella evaluate --prior``).
     prior: Literal["fixed", "sequential"] = "fixed"
     sequential: SequentialSettings = field(default_factory=SequentialSettings)
+    #: World of the ``--orbit-days`` renders and labels (docs/world.md): ``legacy`` or ``moon`` (every
+    #: crater size and state of decay; the labels of craters the catalogue does not hold are kept for
+    #: the detector's metrics, navigation uses the catalogue's).
+    world: Literal["legacy", "moon"] = "legacy"
 
     def validate(self) -> None:
         """Refuse a config without ``min_inliers`` or with an ``od_method`` that is none of its rows.
@@ -244,17 +248,18 @@ class StageLog:
 
 def _orbit_dataset(run_dir: Path, days: float, rendered: bool, workers: int, executor: str,
                    ray_address: str | None, progress: bool, log: StageLog, echo,
-                   device: str = "cpu") -> tuple[Path, bool]:
+                   device: str = "cpu", world: str = "legacy") -> tuple[Path, bool]:
     """The first ``days`` of the CRESENT-365 orbit as a dataset folder under the run folder
     (and whether it was built now)."""
-    from datagen.dataset import build_dataset, load_dataset_config, orbit_poses  # heavy, optional: torch
+    from datagen.dataset import build_dataset, load_dataset_config, orbit_poses, world_overrides  # heavy: torch
 
     if not days > 0:
         raise InputError(f"--orbit-days, value {days!r}: must be positive")
     folder = run_dir / "dataset"
     config_path = REPO_CONFIGS / "cresent365_dataset.yaml"
     orbit_path = REPO_CONFIGS / "cresent365.yaml"
-    base = load_dataset_config(config_path)
+    in_world = world_overrides(world)
+    base = load_dataset_config(config_path, in_world)
     key = stage_key({"days": days, "rendered": rendered, "config": to_mapping(base)},
                     {"config": config_path, "orbit": orbit_path})
     outputs = [folder / "poses.parquet", folder / "gt_ellipses.parquet", folder / "camera.json"]
@@ -265,7 +270,7 @@ def _orbit_dataset(run_dir: Path, days: float, rendered: bool, workers: int, exe
         table, _, _ = orbit_poses(base, folder, progress)  # the whole orbit, reused by build_dataset
         et = table.column("et_s").to_numpy()
         limit = int(np.count_nonzero(et < et[0] + days * 86400.0))
-        overrides = [f"limit={limit}"] + ([] if rendered else ["masks.coco_masks=false"])
+        overrides = [*in_world, f"limit={limit}"] + ([] if rendered else ["masks.coco_masks=false"])
         config = load_dataset_config(config_path, overrides)
         build_dataset(config, folder, workers=workers, executor=executor, ray_address=ray_address,
                       progress=progress, config_path=config_path, render=rendered, device=device)
@@ -618,7 +623,7 @@ def _dataset_stage(state: _RunState, dataset_dir, orbit_days, catalogue) -> None
     if orbit_days is not None:
         dataset_dir, built = _orbit_dataset(state.run, float(orbit_days), not state.simulated, state.workers,
                                             state.executor, state.ray_address, state.progress, state.log,
-                                            state.echo, device=state.device)
+                                            state.echo, device=state.device, world=state.config.world)
         if built:
             state.ran.append("dataset")
         check_dataset(Dataset(dataset_dir), not state.simulated, catalogue)

@@ -226,3 +226,19 @@ def test_split_is_seeded_and_complete():
     assert [len(a[k]) for k in ("train", "val", "test")] == [60, 20, 20]
     assert sorted(a["train"] + a["val"] + a["test"]) == ids.tolist()
     assert make_split(ids, SplitConfig(), seed=3) == a != make_split(ids, SplitConfig(), seed=4)
+
+
+def test_world_overrides_render_and_label_a_config_in_the_moon_world_and_leave_legacy_as_it_is():
+    from datagen.dataset import world_overrides
+    from datagen.render import MOON_RENDER_SETTINGS
+    from stella.errors import ConfigError
+
+    assert world_overrides("legacy") == []
+    moon = load_dataset_config(CONFIGS / "cresent365_dataset.yaml", world_overrides("moon"))
+    legacy = load_dataset_config(CONFIGS / "cresent365_dataset.yaml", world_overrides("legacy"))
+    assert (moon.render.world, moon.masks.world) == ("moon", "moon")
+    assert (legacy.render.world, legacy.masks.world) == ("legacy", "legacy")
+    for key, value in MOON_RENDER_SETTINGS.items():
+        assert getattr(moon.render, key) == value
+    with pytest.raises(ConfigError, match="field 'world', value 'mars'"):
+        world_overrides("mars")
