@@ -1,18 +1,20 @@
 # CPU training on the moon world's multi-scale renders (configs/moon_train.yaml), for real images:
 # the 8 rotations/reflections, gamma, brightness/contrast, blur, sharpening, noise, JPEG artefacts
-# and scale jitter (0.5-2x) on 320 px crops. About 80 minutes on a shared 2-core CPU (resumable: rerun with --resume).
+# and scale jitter (0.5-2x) on 320 px crops, labels of craters the render does not show dropped.
+# About an hour on a shared 2-core CPU (resumable: rerun with --resume).
 #   datagen dataset --config configs/moon_train.yaml --out runs/moon_train --limit 220 --workers 2
 #   train cda --config configs/train_cda_cpu_moon.yaml --dataset runs/moon_train --out runs/cda_moon
 name: cda_cpu_moon
 seed: 0
-epochs: 8
+epochs: 7
 batch_size: 2
 loader_workers: 0
 threads: 1
 data:
   crop_px: 320
-  samples_per_image: 4
+  samples_per_image: 3
   max_val_images: 16
+  min_label_contrast: 1.3          # labels the render does not show (flat, degraded, high Sun) dropped
 model:
   pretrained: true
   detections_per_image: 1500      # a 1024 px moon-world render holds ~850 labelled craters

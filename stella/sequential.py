@@ -19,8 +19,8 @@ when the OD box would be no smaller than the fixed one. Where STELLA-core gives 
 prediction is the fallback: an ``od-predicted`` row of ``estimates.parquet``.
 
 Refitting cost: one cold fit (Gibbs initial orbit and the continuation) per image took 0.03 to
-0.09 s for 8 to 72 fixes of the 2-day orbit on the 2-core CPU, against about 0.5 s of CID per image
-with the fixed prior; so the OD is refitted at every image, cold (no warm start, no propagation
+0.09 s for 8 to 72 fixes of the 2-day orbit on the 2-core CPU, against about 0.5 s of STELLA-core per
+image (mostly the PnC); so the OD is refitted at every image, cold (no warm start, no propagation
 between refits), and ``history_days`` bounds both the cost and the two-body model's error over
 long arcs.
 """

@@ -80,6 +80,11 @@ class DataConfig:
     min_visible_fraction: float = bounded(0.5, ge=0, le=1)
     #: Validation images per epoch (null: the whole split), taken evenly over the split.
     max_val_images: int | None = bounded(None, ge=1)
+    #: Labels of craters that the image does not show are dropped, in training and validation: a label
+    #: is kept when the grey-level spread (10-90 %) inside its mask is at least this multiple of the
+    #: spread in a ring around it (:func:`training.data.label_contrast`; the moon world labels every
+    #: crater, also the flat, degraded ones under a high Sun). 0 keeps every label.
+    min_label_contrast: float = bounded(0.0, ge=0, le=100)
 
 
 @dataclass(frozen=True)

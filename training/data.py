@@ -12,6 +12,7 @@ would.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import cv2
@@ -331,6 +332,93 @@ def sample_seed(seed: int, epoch: int, index: int) -> int:
     return int(np.random.SeedSequence([seed, epoch, index]).generate_state(1, np.uint64)[0] >> np.uint64(1))
 
 
+def mask_patch(mask: np.ndarray) -> tuple[int, int, np.ndarray] | None:
+    """A binary mask's tight patch: ``(row0, col0, patch)`` (uint8), or None for an empty mask.
+
+    Parameters
+    ----------
+    mask : numpy.ndarray of shape (H, W)
+        Nonzero inside.
+
+    Returns
+    -------
+    tuple of (int, int, numpy.ndarray) or None
+        The first row and column of the patch in the image, and the patch.
+    """
+    rows = np.flatnonzero(mask.any(axis=1))
+    if rows.size == 0:
+        return None
+    cols = np.flatnonzero(mask.any(axis=0))
+    return int(rows[0]), int(cols[0]), np.ascontiguousarray(mask[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1],
+                                                             dtype=np.uint8)
+
+
+def label_contrast(image: np.ndarray, row0: int, col0: int, patch: np.ndarray) -> float:
+    """How much a crater stands out: grey-level spread inside its mask over the spread around it.
+
+    The spreads are the 10-90 % percentile ranges of the pixels inside the mask and of those
+    outside it in its bounding box grown by half its size on each side. A crater the image shows
+    (a shadow, a lit wall, a bright halo) spreads its grey levels beyond the terrain's around it;
+    a flat, degraded crater under a high Sun does not (about 1).
+
+    Parameters
+    ----------
+    image : numpy.ndarray of shape (H, W)
+        The image, grey levels.
+    row0, col0 : int
+        Where the patch starts in the image.
+    patch : numpy.ndarray of shape (h, w)
+        The crater's mask over its bounding box (nonzero inside).
+
+    Returns
+    -------
+    float
+        The ratio (inf when the surroundings are perfectly flat and the inside is not).
+    """
+    h, w = patch.shape
+    pad = max(2, int(round(0.5 * max(h, w))))
+    y0, x0 = max(row0 - pad, 0), max(col0 - pad, 0)
+    y1, x1 = min(row0 + h + pad, image.shape[0]), min(col0 + w + pad, image.shape[1])
+    window = image[y0:y1, x0:x1]
+    inside = np.zeros(window.shape, dtype=bool)
+    inside[row0 - y0:row0 - y0 + h, col0 - x0:col0 - x0 + w] = patch > 0
+    if not inside.any() or inside.all():
+        return 0.0
+    lo_in, hi_in = np.percentile(window[inside], [10, 90])
+    lo_out, hi_out = np.percentile(window[~inside], [10, 90])
+    spread_in, spread_out = float(hi_in - lo_in), float(hi_out - lo_out)
+    if spread_out <= 0:
+        return math.inf if spread_in > 0 else 0.0
+    return spread_in / spread_out
+
+
+def visible_rles(image: np.ndarray, annotations: list[dict], min_contrast: float) -> list[dict]:
+    """The RLEs of the annotations whose crater the image shows (:func:`label_contrast` >= ``min_contrast``).
+
+    Parameters
+    ----------
+    image : numpy.ndarray of shape (H, W)
+        The image.
+    annotations : list of dict
+        Its COCO annotations.
+    min_contrast : float
+        The threshold (0: every annotation).
+
+    Returns
+    -------
+    list of dict
+        pycocotools RLEs (:func:`ground_truth_rles`) of the kept annotations.
+    """
+    if min_contrast <= 0:
+        return ground_truth_rles(annotations)
+    kept = []
+    for ann in annotations:
+        found = mask_patch(decode_rle(ann["segmentation"]))
+        if found is not None and label_contrast(image, *found) >= min_contrast:
+            kept.append(ann)
+    return ground_truth_rles(kept)
+
+
 class CraterDataset(torch.utils.data.Dataset):
     """``(image (3, H, W) float, target)`` samples of one split, in torchvision's detection format.
 
@@ -390,8 +478,8 @@ class CraterDataset(torch.utils.data.Dataset):
             x0 = int(rng.integers(0, width - cw + 1))
         else:
             y0, x0, ch, cw = 0, 0, height, width
+        masks = self._crop_masks(image_id, image, x0, y0, cw, ch)
         image = image[y0:y0 + ch, x0:x0 + cw]
-        masks = self._crop_masks(image_id, x0, y0, cw, ch)
         if window != crop and ch == cw:
             image, masks = scale_jitter(image, masks, crop)
             ch = cw = crop
@@ -408,30 +496,33 @@ class CraterDataset(torch.utils.data.Dataset):
                   "image_id": image_id}
         return image_to_tensor(image), target
 
-    def _mask_patches(self, image_id: int) -> list[tuple[int, int, np.ndarray, int]]:
+    def _mask_patches(self, image_id: int, image: np.ndarray) -> list[tuple[int, int, np.ndarray, int]]:
         """Each crater mask of an image as ``(row0, col0, patch, pixels)``: its tight patch, decoded once.
 
         A moon-world render holds hundreds of craters; decoding every full-size mask for every
         crop dominated a CPU step, so each image's masks are decoded on first use and kept as
-        the patches their pixels span (a few MB per image).
+        the patches their pixels span (a few MB per image). Labels below ``min_label_contrast``
+        (:func:`label_contrast`, on the whole image) are left out here.
         """
         patches = self._patches.get(image_id)
         if patches is None:
             patches = []
             for ann in self.annotations.get(image_id, []):
-                full = decode_rle(ann["segmentation"])
-                rows = np.flatnonzero(full.any(axis=1))
-                if rows.size == 0:
+                found = mask_patch(decode_rle(ann["segmentation"]))
+                if found is None:
                     continue
-                cols = np.flatnonzero(full.any(axis=0))
-                patch = np.ascontiguousarray(full[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1], dtype=np.uint8)
-                patches.append((int(rows[0]), int(cols[0]), patch, int(patch.sum())))
+                r0, c0, patch = found
+                if self.data.min_label_contrast > 0 and \
+                        label_contrast(image, r0, c0, patch) < self.data.min_label_contrast:
+                    continue
+                patches.append((r0, c0, patch, int(patch.sum())))
             self._patches[image_id] = patches
         return patches
 
-    def _crop_masks(self, image_id: int, x0: int, y0: int, width: int, height: int) -> np.ndarray:
+    def _crop_masks(self, image_id: int, image: np.ndarray, x0: int, y0: int, width: int,
+                    height: int) -> np.ndarray:
         kept = []
-        for r0, c0, patch, total in self._mask_patches(image_id):
+        for r0, c0, patch, total in self._mask_patches(image_id, image):
             ph, pw = patch.shape
             top, left = max(r0, y0), max(c0, x0)
             bottom, right = min(r0 + ph, y0 + height), min(c0 + pw, x0 + width)

@@ -34,7 +34,7 @@ from training.checkpoint import (
     validate_checkpoint,
 )
 from training.config import TrainConfig
-from training.data import CraterDataset, annotations_by_image, check_images, collate, ground_truth_rles, load_image
+from training.data import CraterDataset, annotations_by_image, check_images, collate, load_image, visible_rles
 from training.model import build_model, count_parameters
 from training.tensorboard import TrainLogger
 
@@ -84,7 +84,7 @@ def epoch_order(n_samples: int, seed: int, epoch: int, rank: int = 0, world: int
     return [int(i) for i in order[rank::world][:per_rank]]
 
 
-def validation_samples(dataset: Dataset, image_ids: np.ndarray):
+def validation_samples(dataset: Dataset, image_ids: np.ndarray, min_label_contrast: float = 0.0):
     """``(image_id, image, ground-truth RLEs)`` for :func:`training.engine.evaluate`.
 
     Parameters
@@ -93,6 +93,9 @@ def validation_samples(dataset: Dataset, image_ids: np.ndarray):
         The dataset folder.
     image_ids : numpy.ndarray of shape (N,), int
         The images to yield, in order.
+    min_label_contrast : float, default 0
+        Labels of craters the image does not show are left out (``data.min_label_contrast``,
+        :func:`training.data.visible_rles`); 0 keeps every label.
 
     Yields
     ------
@@ -105,8 +108,8 @@ def validation_samples(dataset: Dataset, image_ids: np.ndarray):
     """
     by_image = annotations_by_image(dataset)
     for image_id in image_ids:
-        yield (int(image_id), load_image(dataset.image_path(int(image_id))),
-               ground_truth_rles(by_image.get(int(image_id), [])))
+        image = load_image(dataset.image_path(int(image_id)))
+        yield int(image_id), image, visible_rles(image, by_image.get(int(image_id), []), min_label_contrast)
 
 
 def pick_validation_ids(dataset: Dataset, split: str, limit: int | None) -> np.ndarray:
@@ -316,7 +319,8 @@ def train_cda(dataset_dir: str | Path, out_dir: str | Path, config: TrainConfig,
                                         on_step=logger.step if logger is not None else None, progress=bar)
         train_s = time.perf_counter() - epoch_started
         if rank == 0:
-            result = engine.evaluate(model, validation_samples(dataset, val_ids), config.eval.score_thresholds,
+            result = engine.evaluate(model, validation_samples(dataset, val_ids, config.data.min_label_contrast),
+                                     config.eval.score_thresholds,
                                      config.eval.iou_threshold, torch_device, keep_predictions=True)
             record = {"epoch": epoch, "train": losses, "val": result.best, "train_s": train_s,
                       "val_s_per_image": result.seconds_per_image}

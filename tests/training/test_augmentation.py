@@ -226,3 +226,37 @@ def test_scale_jitter_without_crops_and_reversed_ranges_are_refused():
         load_train_config(None, ["augment.scale_range=[0.5, 2.0]"])
     with pytest.raises(ConfigError, match=r"augment.gamma_range.*lo <= hi"):
         load_train_config(None, ["augment.gamma_range=[2.0, 0.5]"])
+
+
+def test_label_contrast_tells_a_crater_the_image_shows_from_one_it_does_not():
+    from training.data import label_contrast, mask_patch, visible_rles
+
+    rng = np.random.default_rng(3)
+    image = (0.5 + 0.02 * rng.standard_normal((80, 80))).astype(np.float32)
+    shown = rasterize_ellipse(np.array([20.0, 20.0, 8.0, 8.0, 0.0]), 80, 80)
+    hidden = rasterize_ellipse(np.array([60.0, 60.0, 8.0, 8.0, 0.0]), 80, 80)
+    yy, xx = np.mgrid[:80, :80]
+    image[(shown > 0) & (xx < 20)] -= 0.3   # the shadowed half of a bowl
+    image[(shown > 0) & (xx >= 20)] += 0.1  # its lit wall
+    assert label_contrast(image, *mask_patch(shown)) > 3.0
+    assert 0.6 < label_contrast(image, *mask_patch(hidden)) < 1.4
+    assert mask_patch(np.zeros((5, 5), np.uint8)) is None
+    from pycocotools import mask as mask_utils
+
+    anns = [{"segmentation": {"size": [80, 80], "counts": mask_utils.encode(np.asfortranarray(m))["counts"].decode()}}
+            for m in (shown, hidden)]
+    assert len(visible_rles(image, anns, 1.3)) == 1 and len(visible_rles(image, anns, 0.0)) == 2
+
+
+def test_a_training_sample_without_invisible_labels_keeps_only_the_craters_the_image_shows(smoke_dataset):
+    from training.data import label_contrast, mask_patch
+
+    dataset = Dataset(smoke_dataset)
+    every = CraterDataset(dataset, "train", DataConfig(), None)
+    shown = CraterDataset(dataset, "train", DataConfig(min_label_contrast=1.3), None)
+    image, all_labels = every[0]
+    _, kept = shown[0]
+    grey = image[0].numpy()
+    ratios = np.array([label_contrast(grey, *mask_patch(m)) for m in all_labels["masks"].numpy()])
+    assert 0 < kept["masks"].shape[0] < all_labels["masks"].shape[0] or (ratios >= 1.3).all()
+    assert kept["masks"].shape[0] == int((ratios >= 1.3).sum())
