@@ -31,6 +31,7 @@ from stella.io.runner import run_items
 from training.checkpoint import (
     ELLIPSE_BIAS_FIELDS,
     apply_ellipse_bias,
+    checkpoint_config,
     disk_full_as_input_error,
     ellipse_bias,
     ellipse_offsets,
@@ -39,7 +40,7 @@ from training.checkpoint import (
     save_checkpoint,
     validate_checkpoint,
 )
-from training.data import annotations_by_image, ground_truth_rles, load_image
+from training.data import annotations_by_image, decode_rle, ground_truth_rles, label_contrast, load_image, mask_patch
 from training.engine import SweepAccumulator, match_image
 from training.inference import predict, predicted_ellipse, prediction_to_ellipses, sun_in_images
 from training.train import pick_validation_ids
@@ -79,8 +80,39 @@ def _init_evaluator(checkpoint: str, dataset_dir: str, device: str, threads: int
     if threads is not None:
         torch.set_num_threads(int(threads))
     dataset = Dataset(dataset_dir)
-    _WORKER.update(model=load_detector(checkpoint, device=device)[0], device=device, dataset=dataset,
-                   annotations=annotations_by_image(dataset))
+    model, ckpt = load_detector(checkpoint, device=device)
+    _WORKER.update(model=model, device=device, dataset=dataset, annotations=annotations_by_image(dataset),
+                   min_label_contrast=checkpoint_config(ckpt, checkpoint).data.min_label_contrast)
+
+
+def shown_annotations(image: np.ndarray, annotations: list[dict], min_contrast: float) -> list[dict]:
+    """The annotations whose crater the image shows (:func:`training.data.label_contrast`).
+
+    A checkpoint is scored on the labels its training kept: those of at least its
+    ``data.min_label_contrast`` (0, every label, for checkpoints trained without the filter).
+
+    Parameters
+    ----------
+    image : numpy.ndarray of shape (H, W)
+        The image.
+    annotations : list of dict
+        Its COCO annotations.
+    min_contrast : float
+        The threshold; 0 keeps every annotation.
+
+    Returns
+    -------
+    list of dict
+        The kept annotations, in their order.
+    """
+    if min_contrast <= 0:
+        return annotations
+    kept = []
+    for ann in annotations:
+        found = mask_patch(decode_rle(ann["segmentation"]))
+        if found is not None and label_contrast(image, *found) >= min_contrast:
+            kept.append(ann)
+    return kept
 
 
 def _evaluate_image(image_id: int) -> dict:
@@ -105,7 +137,7 @@ def _evaluate_prediction(image_id: int):
     if not path.is_file():
         raise InputError(f"{path}: image not found (the dataset has no rendered image {int(image_id)})")
     image = load_image(path)
-    anns = _WORKER["annotations"].get(int(image_id), [])
+    anns = shown_annotations(image, _WORKER["annotations"].get(int(image_id), []), _WORKER["min_label_contrast"])
     rles = ground_truth_rles(anns)
     t0 = time.perf_counter()
     prediction = predict(_WORKER["model"], [image], device=_WORKER["device"])[0]
@@ -206,6 +238,7 @@ def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: 
     report = {"checkpoint": str(checkpoint), "dataset": str(dataset.root), "split": split, "images": len(records),
               "threshold": t, "threshold_source": "given" if threshold is not None else "best F1 on this split",
               "checkpoint_threshold": ckpt.get("threshold"), "sweep": accumulator.table(),
+              "min_label_contrast": checkpoint_config(ckpt, checkpoint).data.min_label_contrast,
               "seconds_per_image": infer_s / len(records)}
     report["table3"] = _table3(records, t)
     report["by_solar_angle"] = _by_solar_angle(records, t)
@@ -592,4 +625,7 @@ def format_table3(report: dict) -> str:
                      f"{r['detections_per_image']:8.2f} {r['true_positives_per_image']:7.2f}")
     lines.append(f"threshold {report['threshold']:.2f} ({report['threshold_source']}), {report['images']} images, "
                  f"{report['seconds_per_image']:.2f} s/image inference")
+    if report.get("min_label_contrast"):
+        lines.append(f"labels: those the images show (contrast >= {report['min_label_contrast']:g}, the checkpoint's "
+                     "training filter)")
     return "\n".join(lines)

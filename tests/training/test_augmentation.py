@@ -260,3 +260,21 @@ def test_a_training_sample_without_invisible_labels_keeps_only_the_craters_the_i
     ratios = np.array([label_contrast(grey, *mask_patch(m)) for m in all_labels["masks"].numpy()])
     assert 0 < kept["masks"].shape[0] < all_labels["masks"].shape[0] or (ratios >= 1.3).all()
     assert kept["masks"].shape[0] == int((ratios >= 1.3).sum())
+
+
+def test_a_checkpoint_is_scored_on_the_labels_its_training_kept():
+    from pycocotools import mask as mask_utils
+
+    from training.evaluation import shown_annotations
+
+    rng = np.random.default_rng(4)
+    image = (0.5 + 0.02 * rng.standard_normal((60, 60))).astype(np.float32)
+    shown = rasterize_ellipse(np.array([15.0, 15.0, 6.0, 6.0, 0.0]), 60, 60)
+    hidden = rasterize_ellipse(np.array([44.0, 44.0, 6.0, 6.0, 0.0]), 60, 60)
+    columns = np.mgrid[:60, :60][1]
+    image[(shown > 0) & (columns < 15)] -= 0.3  # its shadowed half
+    anns = [{"id": k, "segmentation": {"size": [60, 60],
+                                       "counts": mask_utils.encode(np.asfortranarray(m))["counts"].decode()}}
+            for k, m in enumerate((shown, hidden))]
+    assert [a["id"] for a in shown_annotations(image, anns, 1.3)] == [0]
+    assert shown_annotations(image, anns, 0.0) is anns
