@@ -85,6 +85,10 @@ class DataConfig:
     #: spread in a ring around it (:func:`training.data.label_contrast`; the moon world labels every
     #: crater, also the flat, degraded ones under a high Sun). 0 keeps every label.
     min_label_contrast: float = bounded(0.0, ge=0, le=100)
+    #: ... applied to craters whose mask box is smaller than this many px on its longer side only
+    #: (null: to every crater). A large crater's own interior holds other craters and texture, so
+    #: the ratio says less about it, and large craters are the ones a rendered Sun shows best.
+    label_contrast_below_px: float | None = bounded(None, gt=0)
 
 
 @dataclass(frozen=True)

@@ -392,7 +392,36 @@ def label_contrast(image: np.ndarray, row0: int, col0: int, patch: np.ndarray) -
     return spread_in / spread_out
 
 
-def visible_rles(image: np.ndarray, annotations: list[dict], min_contrast: float) -> list[dict]:
+def is_shown(image: np.ndarray, found: tuple[int, int, np.ndarray] | None, min_contrast: float,
+             below_px: float | None = None) -> bool:
+    """Whether a label's crater counts as shown: a mask (:func:`mask_patch`), and either no contrast
+    test (``min_contrast`` 0, or a box of at least ``below_px`` on its longer side) or a passed one.
+
+    Parameters
+    ----------
+    image : numpy.ndarray of shape (H, W)
+        The image.
+    found : tuple or None
+        :func:`mask_patch` of the label's mask.
+    min_contrast : float
+        :func:`label_contrast` threshold (0: none).
+    below_px : float or None
+        The test applies to boxes smaller than this only (None: to all).
+
+    Returns
+    -------
+    bool
+        Keep the label.
+    """
+    if found is None:
+        return False
+    if min_contrast <= 0 or (below_px is not None and max(found[2].shape) >= below_px):
+        return True
+    return label_contrast(image, *found) >= min_contrast
+
+
+def visible_rles(image: np.ndarray, annotations: list[dict], min_contrast: float,
+                 below_px: float | None = None) -> list[dict]:
     """The RLEs of the annotations whose crater the image shows (:func:`label_contrast` >= ``min_contrast``).
 
     Parameters
@@ -403,6 +432,8 @@ def visible_rles(image: np.ndarray, annotations: list[dict], min_contrast: float
         Its COCO annotations.
     min_contrast : float
         The threshold (0: every annotation).
+    below_px : float or None
+        The test applies to boxes smaller than this only (:func:`is_shown`).
 
     Returns
     -------
@@ -411,11 +442,8 @@ def visible_rles(image: np.ndarray, annotations: list[dict], min_contrast: float
     """
     if min_contrast <= 0:
         return ground_truth_rles(annotations)
-    kept = []
-    for ann in annotations:
-        found = mask_patch(decode_rle(ann["segmentation"]))
-        if found is not None and label_contrast(image, *found) >= min_contrast:
-            kept.append(ann)
+    kept = [ann for ann in annotations
+            if is_shown(image, mask_patch(decode_rle(ann["segmentation"])), min_contrast, below_px)]
     return ground_truth_rles(kept)
 
 
@@ -509,12 +537,9 @@ class CraterDataset(torch.utils.data.Dataset):
             patches = []
             for ann in self.annotations.get(image_id, []):
                 found = mask_patch(decode_rle(ann["segmentation"]))
-                if found is None:
+                if not is_shown(image, found, self.data.min_label_contrast, self.data.label_contrast_below_px):
                     continue
                 r0, c0, patch = found
-                if self.data.min_label_contrast > 0 and \
-                        label_contrast(image, r0, c0, patch) < self.data.min_label_contrast:
-                    continue
                 patches.append((r0, c0, patch, int(patch.sum())))
             self._patches[image_id] = patches
         return patches

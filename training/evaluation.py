@@ -40,7 +40,7 @@ from training.checkpoint import (
     save_checkpoint,
     validate_checkpoint,
 )
-from training.data import annotations_by_image, decode_rle, ground_truth_rles, label_contrast, load_image, mask_patch
+from training.data import annotations_by_image, decode_rle, ground_truth_rles, is_shown, load_image, mask_patch
 from training.engine import SweepAccumulator, match_image
 from training.inference import predict, predicted_ellipse, prediction_to_ellipses, sun_in_images
 from training.train import pick_validation_ids
@@ -82,10 +82,12 @@ def _init_evaluator(checkpoint: str, dataset_dir: str, device: str, threads: int
     dataset = Dataset(dataset_dir)
     model, ckpt = load_detector(checkpoint, device=device)
     _WORKER.update(model=model, device=device, dataset=dataset, annotations=annotations_by_image(dataset),
-                   min_label_contrast=checkpoint_config(ckpt, checkpoint).data.min_label_contrast)
+                   label_filter=(checkpoint_config(ckpt, checkpoint).data.min_label_contrast,
+                                 checkpoint_config(ckpt, checkpoint).data.label_contrast_below_px))
 
 
-def shown_annotations(image: np.ndarray, annotations: list[dict], min_contrast: float) -> list[dict]:
+def shown_annotations(image: np.ndarray, annotations: list[dict], min_contrast: float,
+                      below_px: float | None = None) -> list[dict]:
     """The annotations whose crater the image shows (:func:`training.data.label_contrast`).
 
     A checkpoint is scored on the labels its training kept: those of at least its
@@ -99,6 +101,8 @@ def shown_annotations(image: np.ndarray, annotations: list[dict], min_contrast: 
         Its COCO annotations.
     min_contrast : float
         The threshold; 0 keeps every annotation.
+    below_px : float or None
+        The test applies to boxes smaller than this only (``data.label_contrast_below_px``).
 
     Returns
     -------
@@ -107,12 +111,8 @@ def shown_annotations(image: np.ndarray, annotations: list[dict], min_contrast: 
     """
     if min_contrast <= 0:
         return annotations
-    kept = []
-    for ann in annotations:
-        found = mask_patch(decode_rle(ann["segmentation"]))
-        if found is not None and label_contrast(image, *found) >= min_contrast:
-            kept.append(ann)
-    return kept
+    return [ann for ann in annotations
+            if is_shown(image, mask_patch(decode_rle(ann["segmentation"])), min_contrast, below_px)]
 
 
 def _evaluate_image(image_id: int) -> dict:
@@ -137,7 +137,7 @@ def _evaluate_prediction(image_id: int):
     if not path.is_file():
         raise InputError(f"{path}: image not found (the dataset has no rendered image {int(image_id)})")
     image = load_image(path)
-    anns = shown_annotations(image, _WORKER["annotations"].get(int(image_id), []), _WORKER["min_label_contrast"])
+    anns = shown_annotations(image, _WORKER["annotations"].get(int(image_id), []), *_WORKER["label_filter"])
     rles = ground_truth_rles(anns)
     t0 = time.perf_counter()
     prediction = predict(_WORKER["model"], [image], device=_WORKER["device"])[0]

@@ -84,7 +84,8 @@ def epoch_order(n_samples: int, seed: int, epoch: int, rank: int = 0, world: int
     return [int(i) for i in order[rank::world][:per_rank]]
 
 
-def validation_samples(dataset: Dataset, image_ids: np.ndarray, min_label_contrast: float = 0.0):
+def validation_samples(dataset: Dataset, image_ids: np.ndarray, min_label_contrast: float = 0.0,
+                       label_contrast_below_px: float | None = None):
     """``(image_id, image, ground-truth RLEs)`` for :func:`training.engine.evaluate`.
 
     Parameters
@@ -96,6 +97,8 @@ def validation_samples(dataset: Dataset, image_ids: np.ndarray, min_label_contra
     min_label_contrast : float, default 0
         Labels of craters the image does not show are left out (``data.min_label_contrast``,
         :func:`training.data.visible_rles`); 0 keeps every label.
+    label_contrast_below_px : float or None
+        ... for boxes smaller than this only (``data.label_contrast_below_px``).
 
     Yields
     ------
@@ -109,7 +112,8 @@ def validation_samples(dataset: Dataset, image_ids: np.ndarray, min_label_contra
     by_image = annotations_by_image(dataset)
     for image_id in image_ids:
         image = load_image(dataset.image_path(int(image_id)))
-        yield int(image_id), image, visible_rles(image, by_image.get(int(image_id), []), min_label_contrast)
+        yield int(image_id), image, visible_rles(image, by_image.get(int(image_id), []), min_label_contrast,
+                                                 label_contrast_below_px)
 
 
 def pick_validation_ids(dataset: Dataset, split: str, limit: int | None) -> np.ndarray:
@@ -319,7 +323,8 @@ def train_cda(dataset_dir: str | Path, out_dir: str | Path, config: TrainConfig,
                                         on_step=logger.step if logger is not None else None, progress=bar)
         train_s = time.perf_counter() - epoch_started
         if rank == 0:
-            result = engine.evaluate(model, validation_samples(dataset, val_ids, config.data.min_label_contrast),
+            result = engine.evaluate(model, validation_samples(dataset, val_ids, config.data.min_label_contrast,
+                                                               config.data.label_contrast_below_px),
                                      config.eval.score_thresholds,
                                      config.eval.iou_threshold, torch_device, keep_predictions=True)
             record = {"epoch": epoch, "train": losses, "val": result.best, "train_s": train_s,

@@ -278,3 +278,15 @@ def test_a_checkpoint_is_scored_on_the_labels_its_training_kept():
             for k, m in enumerate((shown, hidden))]
     assert [a["id"] for a in shown_annotations(image, anns, 1.3)] == [0]
     assert shown_annotations(image, anns, 0.0) is anns
+
+
+def test_the_contrast_test_spares_labels_at_least_below_px_across():
+    from training.data import is_shown, mask_patch
+
+    rng = np.random.default_rng(5)
+    image = (0.5 + 0.02 * rng.standard_normal((120, 120))).astype(np.float32)
+    small = mask_patch(rasterize_ellipse(np.array([20.0, 20.0, 6.0, 6.0, 0.0]), 120, 120))
+    large = mask_patch(rasterize_ellipse(np.array([70.0, 70.0, 30.0, 30.0, 0.0]), 120, 120))
+    assert not is_shown(image, small, 1.3) and not is_shown(image, large, 1.3)  # flat: neither is shown
+    assert not is_shown(image, small, 1.3, below_px=24.0) and is_shown(image, large, 1.3, below_px=24.0)
+    assert is_shown(image, small, 0.0) and not is_shown(image, None, 0.0)
