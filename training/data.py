@@ -420,9 +420,38 @@ def is_shown(image: np.ndarray, found: tuple[int, int, np.ndarray] | None, min_c
     return label_contrast(image, *found) >= min_contrast
 
 
+def shown_annotations(image: np.ndarray, annotations: list[dict], min_contrast: float,
+                      below_px: float | None = None) -> list[dict]:
+    """The annotations whose crater the image shows (:func:`is_shown`), in their order.
+
+    Training and validation keep these labels (``data.min_label_contrast``), and a checkpoint is
+    scored on them (0, every label, for checkpoints trained without the filter).
+
+    Parameters
+    ----------
+    image : numpy.ndarray of shape (H, W)
+        The image.
+    annotations : list of dict
+        Its COCO annotations.
+    min_contrast : float
+        :func:`label_contrast` threshold; 0 keeps every annotation.
+    below_px : float or None
+        The test applies to boxes smaller than this only (``data.label_contrast_below_px``).
+
+    Returns
+    -------
+    list of dict
+        The kept annotations.
+    """
+    if min_contrast <= 0:
+        return annotations
+    return [ann for ann in annotations
+            if is_shown(image, mask_patch(decode_rle(ann["segmentation"])), min_contrast, below_px)]
+
+
 def visible_rles(image: np.ndarray, annotations: list[dict], min_contrast: float,
                  below_px: float | None = None) -> list[dict]:
-    """The RLEs of the annotations whose crater the image shows (:func:`label_contrast` >= ``min_contrast``).
+    """The pycocotools RLEs (:func:`ground_truth_rles`) of :func:`shown_annotations`.
 
     Parameters
     ----------
@@ -433,18 +462,14 @@ def visible_rles(image: np.ndarray, annotations: list[dict], min_contrast: float
     min_contrast : float
         The threshold (0: every annotation).
     below_px : float or None
-        The test applies to boxes smaller than this only (:func:`is_shown`).
+        The test applies to boxes smaller than this only.
 
     Returns
     -------
     list of dict
-        pycocotools RLEs (:func:`ground_truth_rles`) of the kept annotations.
+        RLEs of the kept annotations.
     """
-    if min_contrast <= 0:
-        return ground_truth_rles(annotations)
-    kept = [ann for ann in annotations
-            if is_shown(image, mask_patch(decode_rle(ann["segmentation"])), min_contrast, below_px)]
-    return ground_truth_rles(kept)
+    return ground_truth_rles(shown_annotations(image, annotations, min_contrast, below_px))
 
 
 class CraterDataset(torch.utils.data.Dataset):

@@ -40,7 +40,7 @@ from training.checkpoint import (
     save_checkpoint,
     validate_checkpoint,
 )
-from training.data import annotations_by_image, decode_rle, ground_truth_rles, is_shown, load_image, mask_patch
+from training.data import annotations_by_image, ground_truth_rles, load_image, shown_annotations
 from training.engine import SweepAccumulator, match_image
 from training.inference import predict, predicted_ellipse, prediction_to_ellipses, sun_in_images
 from training.train import pick_validation_ids
@@ -84,35 +84,6 @@ def _init_evaluator(checkpoint: str, dataset_dir: str, device: str, threads: int
     _WORKER.update(model=model, device=device, dataset=dataset, annotations=annotations_by_image(dataset),
                    label_filter=(checkpoint_config(ckpt, checkpoint).data.min_label_contrast,
                                  checkpoint_config(ckpt, checkpoint).data.label_contrast_below_px))
-
-
-def shown_annotations(image: np.ndarray, annotations: list[dict], min_contrast: float,
-                      below_px: float | None = None) -> list[dict]:
-    """The annotations whose crater the image shows (:func:`training.data.label_contrast`).
-
-    A checkpoint is scored on the labels its training kept: those of at least its
-    ``data.min_label_contrast`` (0, every label, for checkpoints trained without the filter).
-
-    Parameters
-    ----------
-    image : numpy.ndarray of shape (H, W)
-        The image.
-    annotations : list of dict
-        Its COCO annotations.
-    min_contrast : float
-        The threshold; 0 keeps every annotation.
-    below_px : float or None
-        The test applies to boxes smaller than this only (``data.label_contrast_below_px``).
-
-    Returns
-    -------
-    list of dict
-        The kept annotations, in their order.
-    """
-    if min_contrast <= 0:
-        return annotations
-    return [ann for ann in annotations
-            if is_shown(image, mask_patch(decode_rle(ann["segmentation"])), min_contrast, below_px)]
 
 
 def _evaluate_image(image_id: int) -> dict:

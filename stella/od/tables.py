@@ -27,8 +27,9 @@ from stella.io.schema import ESTIMATES
 from stella.od.api import ODConfig, OrbitDetermination, determine_orbit
 from stella.od.frames import spice_frames
 
-# The pose columns the OD copies (the optional per-pose sigmas are its inputs, not copied).
-ESTIMATE_COLUMNS = tuple(n for n in ESTIMATES.names if n not in ("sigma_pos_m", "sigma_att_deg"))
+# The pose columns the OD copies (the optional per-pose sigmas are its inputs, and the optional identification
+# time is STELLA-core's: neither is copied).
+ESTIMATE_COLUMNS = tuple(n for n in ESTIMATES.names if n not in ("sigma_pos_m", "sigma_att_deg", "cid_runtime_s"))
 OD_METHOD = "od"
 GATED_METHOD = "core-od-gated"
 GATED_REJECTED = "od-rejected"

@@ -265,7 +265,7 @@ def test_a_training_sample_without_invisible_labels_keeps_only_the_craters_the_i
 def test_a_checkpoint_is_scored_on_the_labels_its_training_kept():
     from pycocotools import mask as mask_utils
 
-    from training.evaluation import shown_annotations
+    from training.data import shown_annotations
 
     rng = np.random.default_rng(4)
     image = (0.5 + 0.02 * rng.standard_normal((60, 60))).astype(np.float32)
