@@ -206,13 +206,17 @@ class Dataset:
         size = None
         if self.path("camera.json").is_file():
             size = (int(self.camera.height_px), int(self.camera.width_px))
+        # A mask is its image's size: the COCO image entry's, else the camera's (``train adapt`` mixes
+        # the renders with a mission's images of other sizes).
+        sizes = {im.get("id"): (im["height"], im["width"]) for im in coco["images"]
+                 if isinstance(im, dict) and isinstance(im.get("height"), int) and isinstance(im.get("width"), int)}
         for k, annotation in enumerate(coco["annotations"]):
             if not isinstance(annotation, dict):
                 raise InputError(f"{path}: annotations[{k}]: not an object")
             segmentation = annotation.get("segmentation")
             if not isinstance(segmentation, dict) or "counts" not in segmentation:
                 continue  # not an RLE: the reader that needs one says so
-            problem = rle_problem(segmentation, size)
+            problem = rle_problem(segmentation, sizes.get(annotation.get("image_id"), size))
             if problem:
                 counts = segmentation.get("counts")
                 shown = (counts[:24] + "...") if isinstance(counts, str) and len(counts) > 24 else counts
@@ -310,7 +314,8 @@ def rle_problem(segmentation: dict, size: tuple[int, int] | None = None) -> str 
             or not all(isinstance(n, int) and not isinstance(n, bool) and n > 0 for n in shape)):
         return f"segmentation size {shape!r} is not [height, width] in pixels"
     if size is not None and tuple(shape) != tuple(size):
-        return f"segmentation size {shape[0]}x{shape[1]} (h x w) is not the camera's {size[0]}x{size[1]}"
+        return (f"segmentation size {shape[0]}x{shape[1]} (h x w) is not its image's {size[0]}x{size[1]} "
+                "(its COCO image entry, else camera.json)")
     counts = segmentation.get("counts")
     if isinstance(counts, (str, bytes)):
         try:

@@ -106,3 +106,25 @@ def test_a_folder_without_images_is_one_line_naming_the_flag(smoke_run, smoke_da
                                     "--dataset", smoke_dataset, "--out", tmp_path / "x.pt"])
     assert code != 0 and "--images" in stderr and "no image" in stderr and "Traceback" not in stderr
     assert len(stderr.strip().splitlines()) == 1
+
+
+def test_a_mask_is_checked_against_its_own_images_size_and_else_the_cameras(tmp_path):
+    from pycocotools import mask as mask_utils
+
+    from stella.errors import InputError
+
+    def rle(h, w):
+        return {"size": [h, w], "counts": mask_utils.encode(np.asfortranarray(np.ones((h, w), np.uint8)))["counts"]
+                .decode()}
+
+    (tmp_path / "camera.json").write_text(json.dumps({"fx_px": 50.0, "fy_px": 50.0, "cx_px": 31.5, "cy_px": 31.5,
+                                                      "width_px": 64, "height_px": 64}))
+    coco = {"images": [{"id": 1, "width": 40, "height": 30}, {"id": 2}],
+            "annotations": [{"id": 1, "image_id": 1, "segmentation": rle(30, 40)},
+                            {"id": 2, "image_id": 2, "segmentation": rle(64, 64)}]}
+    (tmp_path / "annotations.json").write_text(json.dumps(coco))
+    assert len(Dataset(tmp_path).annotations["annotations"]) == 2
+    coco["annotations"][1]["segmentation"] = rle(30, 40)  # image 2 has no size: the camera's 64 x 64
+    (tmp_path / "annotations.json").write_text(json.dumps(coco))
+    with pytest.raises(InputError, match=r"annotation id 2 .*segmentation size 30x40 \(h x w\) is not its image's 64x64"):
+        _ = Dataset(tmp_path).annotations
