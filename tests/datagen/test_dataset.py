@@ -242,3 +242,9 @@ def test_world_overrides_render_and_label_a_config_in_the_moon_world_and_leave_l
         assert getattr(moon.render, key) == value
     with pytest.raises(ConfigError, match="field 'world', value 'mars'"):
         world_overrides("mars")
+
+
+def test_the_moon_training_dataset_config_is_multi_scale_and_labels_the_moon_world():
+    config = load_dataset_config(CONFIGS / "moon_train.yaml")
+    assert config.poses.random.altitude_range_km == (30.0, 200.0)
+    assert (config.render.world, config.masks.world) == ("moon", "moon")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -113,3 +114,16 @@ def test_init_checkpoint_starts_a_run_from_that_checkpoints_weights_and_refuses_
     other = build_model(load_train_config(SMOKE_CONFIG, ["model.fpn_channels=32"]).model, image_size_px=128)
     with pytest.raises(InputError, match=r"best.pt: field 'model\..*do not fit the network"):
         init_weights(other, best)
+
+
+def test_the_moon_world_training_configs_load_with_their_augmentation_and_label_filter():
+    from training.config import load_train_config
+
+    configs = Path(__file__).resolve().parents[2] / "configs"
+    stage1 = load_train_config(configs / "train_cda_cpu_moon.yaml")
+    assert stage1.augment.dihedral_p == 1.0 and stage1.augment.scale_range == (0.5, 2.0)
+    assert stage1.data.min_label_contrast == 1.3 and stage1.data.label_contrast_below_px is None
+    stage2 = load_train_config(configs / "train_cda_cpu_moon_stage2.yaml")
+    assert stage2.init_checkpoint.endswith("stage1_best_epoch5.pt") and stage2.data.label_contrast_below_px == 24.0
+    assert stage2.model == dataclasses.replace(stage1.model, rpn_pre_nms_top_n_train=3000,
+                                               rpn_post_nms_top_n_train=2000, box_batch_size_per_image=512)
