@@ -41,7 +41,7 @@ from stella.errors import InputError
 from stella.geometry import rasterize_ellipse
 from stella.io import atomic_write_json, build_manifest, read_json, sha256_file
 from stella.io.dataset import Dataset
-from training.checkpoint import checkpoint_config, ellipse_bias, export_checkpoint, load_detector
+from training.checkpoint import checkpoint_config, ellipse_bias, export_checkpoint, load_checkpoint, load_detector
 from training.config import TrainConfig
 from training.data import read_grey_image
 from training.tiles import DEFAULT_OVERLAP_PX, DEFAULT_TILE_PX, detect_in_tiles
@@ -163,7 +163,7 @@ def pseudo_labels(checkpoint: Path, files: Sequence[Path], config: AdaptConfig, 
         ``key`` (what the labels were made from) and ``images``: per image its ``file``, ``sha256``,
         ``width``, ``height`` and ``ellipses`` ``[x, y, a, b, theta]`` px with their ``scores``.
     """
-    model, ckpt = load_detector(checkpoint)
+    ckpt = load_checkpoint(checkpoint)  # the network is built only when the labels must be made
     threshold = pseudo_threshold(config, float(ckpt["threshold"]))
     digests = [sha256_file(f) for f in files]
     key = {"checkpoint_sha256": sha256_file(checkpoint), "threshold": threshold,
@@ -173,6 +173,7 @@ def pseudo_labels(checkpoint: Path, files: Sequence[Path], config: AdaptConfig, 
         previous = read_json(out)
         if previous.get("key") == key:
             return previous
+    model = load_detector(checkpoint)[0]
     bias = ellipse_bias(ckpt)  # the checkpoint's calibration, as `stella detect` applies it
     images = []
     for path, digest in zip(files, tqdm(digests, desc="pseudo-labels", unit="image", disable=not progress)):
@@ -391,7 +392,7 @@ def adapt_checkpoint(checkpoint: str | Path, images: str | Path, renders: str | 
         raise InputError(f"{checkpoint}: no detection of confidence >= {labels['threshold']:.2f} on the "
                          f"{len(files)} images of {images}: nothing to adapt to (lower pseudo_threshold)")
     data = write_adapt_dataset(render_set, labels, config, work / "data", progress)
-    train_config = adapted_train_config(checkpoint_config(load_detector(checkpoint)[1], checkpoint),
+    train_config = adapted_train_config(checkpoint_config(load_checkpoint(checkpoint), checkpoint),
                                         checkpoint, config)
     run = work / "run"
     resume = (run / "last.pt").is_file()

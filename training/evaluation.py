@@ -81,9 +81,9 @@ def _init_evaluator(checkpoint: str, dataset_dir: str, device: str, threads: int
         torch.set_num_threads(int(threads))
     dataset = Dataset(dataset_dir)
     model, ckpt = load_detector(checkpoint, device=device)
+    data = checkpoint_config(ckpt, checkpoint).data  # scored on the labels its training kept
     _WORKER.update(model=model, device=device, dataset=dataset, annotations=annotations_by_image(dataset),
-                   label_filter=(checkpoint_config(ckpt, checkpoint).data.min_label_contrast,
-                                 checkpoint_config(ckpt, checkpoint).data.label_contrast_below_px))
+                   label_filter=(data.min_label_contrast, data.label_contrast_below_px))
 
 
 def _evaluate_image(image_id: int) -> dict:
