@@ -23,10 +23,16 @@ With ``world: moon`` the background craters of the moon world (docs/world.md) ar
 through the same filters, with ``in_catalogue`` false; training uses every label, navigation
 (simulated detections, identification, metrics) only ``in_catalogue`` ones.
 
+7. when the images are there (``datagen dataset`` renders first): every label records how plainly
+   its image shows the crater, ``contrast`` (:func:`stella.geometry.visibility.label_contrast`),
+   and labels below ``min_label_contrast`` are dropped (``not-shown``; 0, the default, keeps all).
+
 Outputs (docs/conventions.md): ``gt_ellipses.parquet`` (``image_id, crater_id, x_px, y_px, a_px, b_px,
-theta_rad, in_catalogue``) and ``annotations.json`` (COCO instance segmentation, one category ``crater``,
-compressed RLE masks from pycocotools, ``bbox`` and ``area`` of the mask, and per annotation the
-extra keys ``crater_id`` and ``ellipse`` = ``{"x_px", "y_px", "a_px", "b_px", "theta_rad"}``).
+theta_rad, in_catalogue, contrast``; ``contrast`` NaN without an image) and ``annotations.json``
+(COCO instance segmentation, one category ``crater``, compressed RLE masks from pycocotools, ``bbox``
+and ``area`` of the mask, and per annotation the
+extra keys ``crater_id``, ``in_catalogue``, ``ellipse`` = ``{"x_px", "y_px", "a_px", "b_px", "theta_rad"}``
+and, for a rendered image, ``contrast``).
 A pixel (u, v) (centres at integers) is inside when ``[u v 1] A [u v 1]^T < 0`` for the
 ellipse's conic ``A``; the image file names are ``images/{image_id:06d}.png``.
 """
@@ -59,13 +65,14 @@ from stella.geometry import (
     rasterize_ellipse,
     rim_points_moon,
 )
+from stella.geometry.visibility import label_contrast
 from stella.io import atomic_write_json, atomic_write_table, build_manifest
 from stella.io.dataset import Dataset
 from stella.io.png import png_size_problem
 from stella.io.readers import PoseSet
 from stella.io.runner import run_items
 
-GT_COLUMNS = ("image_id", "crater_id", "x_px", "y_px", "a_px", "b_px", "theta_rad", "in_catalogue")
+GT_COLUMNS = ("image_id", "crater_id", "x_px", "y_px", "a_px", "b_px", "theta_rad", "in_catalogue", "contrast")
 COCO_CATEGORY = {"id": 1, "name": "crater", "supercategory": "landform"}
 
 #: Rejection reasons counted in the manifest, after those of :data:`stella.geometry.REASON_NAMES`.
@@ -76,6 +83,7 @@ REJECT_RIM_OUTSIDE = "rim-fraction-in-image-below-min"
 REJECT_EMISSION = "emission-angle-above-max"
 REJECT_OCCLUDED = "hidden-by-terrain"
 REJECT_EMPTY_MASK = "empty-mask"
+REJECT_NOT_SHOWN = "not-shown"
 
 
 @dataclass(frozen=True)
@@ -102,6 +110,15 @@ class MaskConfig:
     #: also the background craters below the catalogue's smallest diameter (``in_catalogue``
     #: false). Must match ``render.world`` so that labels are the craters drawn.
     world: Literal["legacy", "moon"] = "legacy"
+    #: Labels of craters that their rendered image does not show are dropped (rejection
+    #: ``not-shown``): a label is kept when the grey-level spread inside its mask is at least this
+    #: multiple of the spread around it (:func:`stella.geometry.visibility.label_contrast`; a
+    #: flat, degraded crater under a high Sun is about 1). Needs the images; 0 keeps every label.
+    #: Either way, every label of a rendered image records its ratio (``contrast``).
+    min_label_contrast: float = bounded(0.0, ge=0, le=100)
+    #: ... applied to craters whose mask box is smaller than this many px on its longer side only
+    #: (null: to every crater): a large crater's interior holds other craters and texture.
+    label_contrast_below_px: float | None = bounded(None, gt=0)
 
     def validate(self) -> None:
         """The world by name (the loader checks the declared bounds; this also serves configs built in code)."""
@@ -370,7 +387,8 @@ def ellipse_record(ellipse: np.ndarray) -> dict[str, float]:
 
 def coco_annotations_for_image(image_id: int, crater_id: np.ndarray, ellipses: np.ndarray, camera: Camera,
                                first_annotation_id: int,
-                               in_catalogue: np.ndarray | None = None) -> tuple[list[dict[str, Any]], np.ndarray]:
+                               in_catalogue: np.ndarray | None = None, image: np.ndarray | None = None,
+                               ) -> tuple[list[dict[str, Any]], np.ndarray]:
     """COCO annotations of one image; returns them and a (K,) bool of the craters kept (non-empty masks).
 
     Each annotation carries ``in_catalogue`` (default True for every crater).
@@ -389,6 +407,9 @@ def coco_annotations_for_image(image_id: int, crater_id: np.ndarray, ellipses: n
         Id of the first annotation; the next ones count up.
     in_catalogue : numpy.ndarray of shape (K,), bool, or None
         Whether each crater is in the catalogue (None: all).
+    image : numpy.ndarray of shape (H, W) or None, optional
+        The rendered image, grey levels: each annotation then records ``contrast``
+        (:func:`stella.geometry.visibility.label_contrast` of its mask).
 
     Returns
     -------
@@ -414,13 +435,51 @@ def coco_annotations_for_image(image_id: int, crater_id: np.ndarray, ellipses: n
         area = float(mask_utils.area(rle))
         bbox = [float(v) for v in mask_utils.toBbox(rle)]
         counts = rle["counts"].decode("ascii") if isinstance(rle["counts"], bytes) else rle["counts"]
-        annotations.append({"id": next_id, "image_id": int(image_id), "category_id": COCO_CATEGORY["id"],
-                            "segmentation": {"size": [camera.height_px, camera.width_px], "counts": counts},
-                            "area": area, "bbox": bbox, "iscrowd": 0, "crater_id": int(cid),
-                            "in_catalogue": bool(in_catalogue[k]), "ellipse": ellipse_record(ell)})
+        annotation = {"id": next_id, "image_id": int(image_id), "category_id": COCO_CATEGORY["id"],
+                      "segmentation": {"size": [camera.height_px, camera.width_px], "counts": counts},
+                      "area": area, "bbox": bbox, "iscrowd": 0, "crater_id": int(cid),
+                      "in_catalogue": bool(in_catalogue[k]), "ellipse": ellipse_record(ell)}
+        if image is not None:
+            x0, y0 = int(bbox[0]), int(bbox[1])
+            patch = mask[y0:y0 + int(math.ceil(bbox[3])), x0:x0 + int(math.ceil(bbox[2]))]
+            annotation["contrast"] = _json_ratio(label_contrast(image, y0, x0, patch))
+        annotations.append(annotation)
         kept[k] = True
         next_id += 1
     return annotations, kept
+
+
+def _json_ratio(value: float) -> float:
+    """A contrast ratio that JSON can hold (an infinite one, flat surroundings, becomes 1e9)."""
+    return float(min(value, 1e9))
+
+
+def read_render(path: Path) -> np.ndarray:
+    """A rendered image as float grey levels in [0, 1] (8- or 16-bit PNG; colour averaged).
+
+    Parameters
+    ----------
+    path : pathlib.Path
+        The PNG file.
+
+    Returns
+    -------
+    image : numpy.ndarray of shape (H, W), float32
+        Grey levels over the full scale of the file's bit depth.
+
+    Raises
+    ------
+    stella.errors.InputError
+        When the file cannot be decoded.
+    """
+    import cv2  # heavy; only for labels of rendered images
+
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise InputError(f"{path}: image cannot be decoded")
+    scale = 65535.0 if image.dtype == np.uint16 else 255.0
+    image = image.astype(np.float32) / scale
+    return image.mean(axis=2) if image.ndim == 3 else image
 
 
 def image_file_name(image_id: int) -> str:
@@ -513,18 +572,36 @@ def _init_mask_files(catalogue_path: str, dem: str | None, camera: dict, config:
 def _mask_item(item: tuple[int, np.ndarray, np.ndarray]) -> tuple[int, str | None, Any]:
     """Ground truth of one pose: (image_id, problem with its image or None, (annotations, kept, truth))."""
     image_id, position, R = item
-    camera = _WORKER["camera"]
+    camera, config = _WORKER["camera"], _WORKER["config"]
+    image = None
     if _WORKER["images_dir"] is not None:
-        problem = check_image_file(Path(_WORKER["images_dir"]) / f"{image_id:06d}.png", camera)
+        path = Path(_WORKER["images_dir"]) / f"{image_id:06d}.png"
+        problem = check_image_file(path, camera)
         if problem is not None:
             return image_id, problem, None
-    truth = image_ground_truth(_WORKER["catalogue"], position, R, camera, _WORKER["config"], _WORKER["terrain"],
+        image = read_render(path) if config.coco_masks else None
+    truth = image_ground_truth(_WORKER["catalogue"], position, R, camera, config, _WORKER["terrain"],
                                world=_WORKER.get("world"))
-    if not _WORKER["config"].coco_masks:
-        return image_id, None, ([], np.ones(truth.crater_id.shape[0], dtype=bool), truth)
+    if not config.coco_masks:
+        return image_id, None, ([], np.ones(truth.crater_id.shape[0], dtype=bool), truth, None)
     anns, kept = coco_annotations_for_image(image_id, truth.crater_id, truth.ellipses, camera, first_annotation_id=1,
-                                            in_catalogue=truth.in_catalogue)
-    return image_id, None, (anns, kept, truth)
+                                            in_catalogue=truth.in_catalogue, image=image)
+    contrast = np.full(truth.crater_id.shape[0], np.nan)
+    if image is not None:
+        contrast[kept] = [ann["contrast"] for ann in anns]
+        if config.min_label_contrast > 0:
+            long_side = np.array([max(ann["bbox"][2], ann["bbox"][3]) for ann in anns])
+            exempt = (long_side >= config.label_contrast_below_px if config.label_contrast_below_px is not None
+                      else np.zeros(len(anns), dtype=bool))
+            shown = exempt | (contrast[kept] >= config.min_label_contrast)
+            truth.rejected[REJECT_NOT_SHOWN] = int((~shown).sum())
+            rows = np.flatnonzero(kept)
+            kept = kept.copy()
+            kept[rows[~shown]] = False
+            anns = [ann for ann, keep in zip(anns, shown) if keep]
+            for k, ann in enumerate(anns):
+                ann["id"] = 1 + k
+    return image_id, None, (anns, kept, truth, contrast)
 
 
 def write_ground_truth(out_dir: str | Path, poses: PoseSet, camera: Camera, catalogue: CraterSet,
@@ -599,12 +676,12 @@ def write_ground_truth(out_dir: str | Path, poses: PoseSet, camera: Camera, cata
             skipped[image_id] = problem
             warn(f"warning: {Path(images_dir) / f'{image_id:06d}.png'}: {problem}; image skipped")
             continue
-        anns, kept, truth = value
+        anns, kept, truth, contrast = value
         for name, n in truth.rejected.items():
             rejected[name] = rejected.get(name, 0) + n
         for k, ann in enumerate(anns):  # annotation ids run over the whole file
             ann["id"] = len(annotations) + 1 + k
-        _count(rejected, REJECT_EMPTY_MASK, int((~kept).sum()))
+        _count(rejected, REJECT_EMPTY_MASK, int((~kept).sum()) - truth.rejected.get(REJECT_NOT_SHOWN, 0))
         annotations.extend(anns)
         images.append({"id": image_id, "file_name": image_file_name(image_id),
                        "width": camera.width_px, "height": camera.height_px})
@@ -614,6 +691,7 @@ def write_ground_truth(out_dir: str | Path, poses: PoseSet, camera: Camera, cata
         for j, name in enumerate(GT_COLUMNS[2:7]):
             gt[name].append(ell[:, j])
         gt["in_catalogue"].append(truth.in_catalogue[kept])
+        gt["contrast"].append(np.full(int(kept.sum()), np.nan) if contrast is None else contrast[kept])
     types = {"image_id": pa.int64(), "crater_id": pa.int64(), "in_catalogue": pa.bool_()}
     table = pa.table({name: pa.array(np.concatenate(gt[name]) if gt[name] else np.zeros(0, dtype=bool if
                                      name == "in_catalogue" else float), types.get(name, pa.float64()))

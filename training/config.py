@@ -55,6 +55,22 @@ class ModelConfig:
     box_score_thresh: float = bounded(0.05, ge=0, lt=1)
     box_nms_thresh: float = bounded(0.4, gt=0, le=1)
     box_batch_size_per_image: int = bounded(256, ge=1)
+    #: Proposals kept per FPN level after NMS on top of the best ``rpn_post_nms_top_n`` overall, so
+    #: that hundreds of confident small-crater proposals do not crowd out the large craters'
+    #: (``training.model.LevelAwareRPN``). 0: the stock selection.
+    rpn_level_reserve: int = bounded(0, ge=0)
+    #: Anchors per FPN level added to each image's RPN training sample (at most half positive), so
+    #: that the coarse levels, a few hundred anchors of tens of thousands, are trained. 0: stock.
+    rpn_level_batch: int = bounded(0, ge=0)
+    #: Box side (sqrt of its area, px) pooled from the stride-16 level by the box and mask heads; a box
+    #: twice as wide is pooled from the next coarser level (Lin et al. 2017, eq. 1). torchvision's 224
+    #: suits ImageNet objects and pools every crater under 448 px from strides 4-8, whose receptive
+    #: fields see a large degraded crater's texture but not the crater; 56 pools 28-56 px boxes at
+    #: stride 8, 56-112 px at 16, larger at 32 (below 28 px: stride 4).
+    roi_canonical_px: int = bounded(224, ge=8, le=1024)
+    #: Positive training boxes of craters at least this wide (longer side, px) take up to half of the
+    #: box head's positive share first (``training.model.SizeBalancedRoIHeads``). 0: stock sampling.
+    roi_large_px: float = bounded(0.0, ge=0)
 
     def validate(self) -> None:
         if self.frozen_blocks and not self.pretrained:
@@ -89,6 +105,12 @@ class DataConfig:
     #: (null: to every crater). A large crater's own interior holds other craters and texture, so
     #: the ratio says less about it, and large craters are the ones a rendered Sun shows best.
     label_contrast_below_px: float | None = bounded(None, gt=0)
+    #: Share of training crops placed around a large crater (one whose longer side, after the scale
+    #: jitter, is at least ``large_crater_px`` and fits the crop), drawn at random among them; the
+    #: others are placed uniformly. Large craters are a few in a thousand labels of a moon-world
+    #: render, and uniform crops of a few hundred px rarely hold one whole. 0: uniform crops only.
+    large_crater_crop_p: float = bounded(0.0, ge=0, le=1)
+    large_crater_px: float = bounded(48.0, gt=0)
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,6 @@ would.
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import cv2
@@ -21,6 +20,7 @@ import torch
 from pycocotools import mask as mask_utils
 
 from stella.errors import InputError
+from stella.geometry.visibility import label_contrast, mask_patch
 from stella.io.dataset import Dataset
 from stella.io.png import check_image_file
 from training.config import AugmentConfig, DataConfig
@@ -332,66 +332,6 @@ def sample_seed(seed: int, epoch: int, index: int) -> int:
     return int(np.random.SeedSequence([seed, epoch, index]).generate_state(1, np.uint64)[0] >> np.uint64(1))
 
 
-def mask_patch(mask: np.ndarray) -> tuple[int, int, np.ndarray] | None:
-    """A binary mask's tight patch: ``(row0, col0, patch)`` (uint8), or None for an empty mask.
-
-    Parameters
-    ----------
-    mask : numpy.ndarray of shape (H, W)
-        Nonzero inside.
-
-    Returns
-    -------
-    tuple of (int, int, numpy.ndarray) or None
-        The first row and column of the patch in the image, and the patch.
-    """
-    rows = np.flatnonzero(mask.any(axis=1))
-    if rows.size == 0:
-        return None
-    cols = np.flatnonzero(mask.any(axis=0))
-    return int(rows[0]), int(cols[0]), np.ascontiguousarray(mask[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1],
-                                                             dtype=np.uint8)
-
-
-def label_contrast(image: np.ndarray, row0: int, col0: int, patch: np.ndarray) -> float:
-    """How much a crater stands out: grey-level spread inside its mask over the spread around it.
-
-    The spreads are the 10-90 % percentile ranges of the pixels inside the mask and of those
-    outside it in its bounding box grown by half its size on each side. A crater the image shows
-    (a shadow, a lit wall, a bright halo) spreads its grey levels beyond the terrain's around it;
-    a flat, degraded crater under a high Sun does not (about 1).
-
-    Parameters
-    ----------
-    image : numpy.ndarray of shape (H, W)
-        The image, grey levels.
-    row0, col0 : int
-        Where the patch starts in the image.
-    patch : numpy.ndarray of shape (h, w)
-        The crater's mask over its bounding box (nonzero inside).
-
-    Returns
-    -------
-    float
-        The ratio (inf when the surroundings are perfectly flat and the inside is not).
-    """
-    h, w = patch.shape
-    pad = max(2, int(round(0.5 * max(h, w))))
-    y0, x0 = max(row0 - pad, 0), max(col0 - pad, 0)
-    y1, x1 = min(row0 + h + pad, image.shape[0]), min(col0 + w + pad, image.shape[1])
-    window = image[y0:y1, x0:x1]
-    inside = np.zeros(window.shape, dtype=bool)
-    inside[row0 - y0:row0 - y0 + h, col0 - x0:col0 - x0 + w] = patch > 0
-    if not inside.any() or inside.all():
-        return 0.0
-    lo_in, hi_in = np.percentile(window[inside], [10, 90])
-    lo_out, hi_out = np.percentile(window[~inside], [10, 90])
-    spread_in, spread_out = float(hi_in - lo_in), float(hi_out - lo_out)
-    if spread_out <= 0:
-        return math.inf if spread_in > 0 else 0.0
-    return spread_in / spread_out
-
-
 def is_shown(image: np.ndarray, found: tuple[int, int, np.ndarray] | None, min_contrast: float,
              below_px: float | None = None) -> bool:
     """Whether a label's crater counts as shown: a mask (:func:`mask_patch`), and either no contrast
@@ -529,6 +469,8 @@ class CraterDataset(torch.utils.data.Dataset):
             ch, cw = min(window, height), min(window, width)
             y0 = int(rng.integers(0, height - ch + 1))
             x0 = int(rng.integers(0, width - cw + 1))
+            if self.data.large_crater_crop_p > 0 and rng.random() < self.data.large_crater_crop_p:
+                y0, x0 = self._around_large_crater(image_id, image, ch, cw, window / crop, rng, (y0, x0))
         else:
             y0, x0, ch, cw = 0, 0, height, width
         masks = self._crop_masks(image_id, image, x0, y0, cw, ch)
@@ -568,6 +510,25 @@ class CraterDataset(torch.utils.data.Dataset):
                 patches.append((r0, c0, patch, int(patch.sum())))
             self._patches[image_id] = patches
         return patches
+
+    def _around_large_crater(self, image_id: int, image: np.ndarray, ch: int, cw: int, shrink: float,
+                             rng: np.random.Generator, fallback: tuple[int, int]) -> tuple[int, int]:
+        """A crop corner ``(y0, x0)`` whose ``ch`` x ``cw`` window holds a whole large crater.
+
+        A crater qualifies when its longer side is at least ``large_crater_px`` once the window is
+        resampled by ``1 / shrink`` and it fits the window; one is drawn at random and the window
+        placed at random around it. ``fallback`` is returned when the image has none.
+        """
+        height, width = image.shape
+        fits = [(r0, c0, patch.shape) for r0, c0, patch, _ in self._mask_patches(image_id, image)
+                if max(patch.shape) >= self.data.large_crater_px * shrink
+                and patch.shape[0] <= ch and patch.shape[1] <= cw]
+        if not fits:
+            return fallback
+        r0, c0, (ph, pw) = fits[int(rng.integers(len(fits)))]
+        y0 = int(rng.integers(max(0, r0 + ph - ch), min(r0, height - ch) + 1))
+        x0 = int(rng.integers(max(0, c0 + pw - cw), min(c0, width - cw) + 1))
+        return y0, x0
 
     def _crop_masks(self, image_id: int, image: np.ndarray, x0: int, y0: int, width: int,
                     height: int) -> np.ndarray:

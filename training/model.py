@@ -17,6 +17,7 @@ from collections import OrderedDict
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 from torchvision.models import mobilenet_v2
 from torchvision.models.detection import MaskRCNN
@@ -24,8 +25,11 @@ from torchvision.models.detection.anchor_utils import AnchorGenerator
 from torchvision.models.detection.backbone_utils import BackboneWithFPN
 from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHead
 from torchvision.models.detection.mask_rcnn import MaskRCNNHeads, MaskRCNNPredictor
+from torchvision.models.detection.roi_heads import RoIHeads
+from torchvision.models.detection.rpn import RegionProposalNetwork, concat_box_prediction_layers
 from torchvision.models.detection.transform import GeneralizedRCNNTransform
 from torchvision.ops import MultiScaleRoIAlign
+from torchvision.ops import boxes as box_ops
 from torchvision.ops import misc as misc_ops
 from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
 
@@ -149,6 +153,206 @@ class KeepSizeTransform(GeneralizedRCNNTransform):
         return image, target
 
 
+
+class LevelAwareRPN(RegionProposalNetwork):
+    """torchvision's region proposal network, fair to the coarse FPN levels when asked.
+
+    A moon-world image holds hundreds of small craters for every large one. The stock RPN
+    samples its 256 training anchors from all levels at once, so the stride-32 and stride-64
+    levels (a few hundred anchors of a crop's tens of thousands) are hardly ever trained, and
+    it keeps the ``post_nms_top_n`` best proposals over all levels, so that at test time the
+    thousands of confident small-crater proposals crowd out every large one. Two settings,
+    both off by default (then this is the stock network, proposal for proposal):
+
+    - ``level_reserve``: after the per-level NMS, each level's ``level_reserve`` best proposals
+      are kept as well as the ``post_nms_top_n`` best overall;
+    - ``level_batch``: each image's loss also takes up to ``level_batch`` anchors sampled from
+      each level (half positive at most), on top of the stock sample.
+    """
+
+    def __init__(self, *args, level_reserve: int = 0, level_batch: int = 0, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.level_reserve = int(level_reserve)
+        self.level_batch = int(level_batch)
+
+    def forward(self, images, features, targets=None):
+        """Proposals per image, and the RPN losses in training (the stock contract).
+
+        Parameters
+        ----------
+        images : torchvision.models.detection.image_list.ImageList
+            The batch.
+        features : dict of str to torch.Tensor
+            The FPN levels.
+        targets : list of dict or None, optional
+            Ground-truth ``boxes`` per image (training).
+
+        Returns
+        -------
+        boxes : list of torch.Tensor
+            Proposals (K, 4) per image.
+        losses : dict of str to torch.Tensor
+            ``loss_objectness`` and ``loss_rpn_box_reg`` in training, else empty.
+        """
+        levels = list(features.values())
+        objectness, deltas = self.head(levels)
+        anchors = self.anchor_generator(images, levels)
+        per_level = [int(o[0].numel()) for o in objectness]
+        objectness, deltas = concat_box_prediction_layers(objectness, deltas)
+        proposals = self.box_coder.decode(deltas.detach(), anchors).view(len(anchors), -1, 4)
+        boxes, _ = self.filter_proposals(proposals, objectness, images.image_sizes, per_level)
+        losses = {}
+        if self.training:
+            if targets is None:
+                raise ValueError("targets should not be None")
+            labels, matched = self.assign_targets_to_anchors(anchors, targets)
+            regression_targets = self.box_coder.encode(matched, anchors)
+            loss_objectness, loss_box = self._loss(objectness, deltas, labels, regression_targets, per_level)
+            losses = {"loss_objectness": loss_objectness, "loss_rpn_box_reg": loss_box}
+        return boxes, losses
+
+    def _loss(self, objectness, deltas, labels, regression_targets, per_level):
+        pos_masks, neg_masks = self.fg_bg_sampler(labels)
+        if self.level_batch > 0:
+            bounds = torch.cumsum(torch.tensor([0] + per_level), 0).tolist()
+            for i, image_labels in enumerate(labels):
+                for start, stop in zip(bounds[:-1], bounds[1:]):
+                    pos, neg = self._sample_level(image_labels[start:stop])
+                    pos_masks[i][start:stop] |= pos
+                    neg_masks[i][start:stop] |= neg
+        pos = torch.where(torch.cat(pos_masks))[0]
+        neg = torch.where(torch.cat(neg_masks))[0]
+        sampled = torch.cat([pos, neg])
+        labels = torch.cat(labels)
+        regression_targets = torch.cat(regression_targets)
+        box_loss = F.smooth_l1_loss(deltas[pos], regression_targets[pos], beta=1 / 9,
+                                    reduction="sum") / sampled.numel()
+        objectness_loss = F.binary_cross_entropy_with_logits(objectness.flatten()[sampled], labels[sampled])
+        return objectness_loss, box_loss
+
+    def _sample_level(self, labels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Up to ``level_batch`` anchors of one level, at most half of them positive (as masks)."""
+        positive = torch.where(labels >= 1)[0]
+        negative = torch.where(labels == 0)[0]
+        n_pos = min(positive.numel(), self.level_batch // 2)
+        n_neg = min(negative.numel(), self.level_batch - n_pos)
+        pos = torch.zeros_like(labels, dtype=torch.bool)
+        neg = torch.zeros_like(labels, dtype=torch.bool)
+        pos[positive[torch.randperm(positive.numel(), device=labels.device)[:n_pos]]] = True
+        neg[negative[torch.randperm(negative.numel(), device=labels.device)[:n_neg]]] = True
+        return pos, neg
+
+    def filter_proposals(self, proposals, objectness, image_shapes, num_anchors_per_level):
+        """The stock selection, plus each level's ``level_reserve`` best proposals after NMS.
+
+        Parameters
+        ----------
+        proposals : torch.Tensor of shape (N, A, 4)
+            Decoded anchors per image.
+        objectness : torch.Tensor
+            Their logits.
+        image_shapes : list of tuple of int
+            ``(height, width)`` per image.
+        num_anchors_per_level : list of int
+            Anchors per FPN level.
+
+        Returns
+        -------
+        boxes, scores : list of torch.Tensor
+            The kept proposals and their probabilities, per image.
+        """
+        if self.level_reserve <= 0:
+            return super().filter_proposals(proposals, objectness, image_shapes, num_anchors_per_level)
+        num_images = proposals.shape[0]
+        objectness = objectness.detach().reshape(num_images, -1)
+        levels = torch.cat([torch.full((n,), i, dtype=torch.int64, device=proposals.device)
+                            for i, n in enumerate(num_anchors_per_level)]).reshape(1, -1).expand_as(objectness)
+        top = self._get_top_n_idx(objectness, num_anchors_per_level)
+        batch = torch.arange(num_images, device=proposals.device)[:, None]
+        objectness, levels, proposals = objectness[batch, top], levels[batch, top], proposals[batch, top]
+        final_boxes, final_scores = [], []
+        for boxes, scores, level, shape in zip(proposals, torch.sigmoid(objectness), levels, image_shapes):
+            boxes = box_ops.clip_boxes_to_image(boxes, shape)
+            keep = box_ops.remove_small_boxes(boxes, self.min_size)
+            keep = keep[scores[keep] >= self.score_thresh]
+            boxes, scores, level = boxes[keep], scores[keep], level[keep]
+            keep = box_ops.batched_nms(boxes, scores, level, self.nms_thresh)  # sorted by score
+            chosen = torch.zeros(keep.numel(), dtype=torch.bool, device=keep.device)
+            chosen[: self.post_nms_top_n()] = True
+            kept_levels = level[keep]
+            for value in kept_levels.unique():
+                chosen[torch.where(kept_levels == value)[0][: self.level_reserve]] = True
+            keep = keep[chosen]
+            final_boxes.append(boxes[keep])
+            final_scores.append(scores[keep])
+        return final_boxes, final_scores
+
+
+
+class SizeBalancedRoIHeads(RoIHeads):
+    """torchvision's box and mask heads, with the positive training boxes shared out by crater size.
+
+    The stock heads draw their positive proposals uniformly, so in a moon-world crop (tens of small
+    craters, each with many overlapping proposals, for one large crater with a few) nearly every
+    positive is a small crater while the large proposals are nearly all negatives: the classifier
+    learns that a large box is background (it scored the ground-truth boxes of large validation
+    craters 0.10 at the median). With ``large_px`` > 0, positives matched to a crater whose box is
+    at least ``large_px`` on its longer side take up to half of the positive share first; 0 is the
+    stock sampling.
+    """
+
+    def __init__(self, *args, large_px: float = 0.0, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.large_px = float(large_px)
+
+    def select_training_samples(self, proposals, targets):
+        """Sampled proposals with their matched crater, label and regression target (stock contract).
+
+        Parameters
+        ----------
+        proposals : list of torch.Tensor
+            RPN proposals (K, 4) per image.
+        targets : list of dict
+            Ground truth per image (``boxes``, ``labels``).
+
+        Returns
+        -------
+        proposals, matched_idxs, labels, regression_targets : list of torch.Tensor
+            As :meth:`torchvision.models.detection.roi_heads.RoIHeads.select_training_samples`.
+        """
+        if self.large_px <= 0:
+            return super().select_training_samples(proposals, targets)
+        self.check_targets(targets)
+        dtype = proposals[0].dtype
+        gt_boxes = [t["boxes"].to(dtype) for t in targets]
+        proposals = self.add_gt_proposals(proposals, gt_boxes)
+        matched_idxs, labels = self.assign_targets_to_proposals(proposals, gt_boxes, [t["labels"] for t in targets])
+        regression = []
+        for i in range(len(proposals)):
+            boxes = gt_boxes[i] if gt_boxes[i].numel() else torch.zeros((1, 4), dtype=dtype,
+                                                                          device=proposals[i].device)
+            side = torch.maximum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1])[matched_idxs[i]]
+            keep = self._sample(labels[i], side)
+            proposals[i], labels[i], matched_idxs[i] = proposals[i][keep], labels[i][keep], matched_idxs[i][keep]
+            regression.append(boxes[matched_idxs[i]])
+        return proposals, matched_idxs, labels, self.box_coder.encode(regression, proposals)
+
+    def _sample(self, labels: torch.Tensor, side: torch.Tensor) -> torch.Tensor:
+        """Indices of one image's sample: large positives first (up to half the positive share), then
+        small ones, then negatives to the batch size."""
+        batch = self.fg_bg_sampler.batch_size_per_image
+        share = int(batch * self.fg_bg_sampler.positive_fraction)
+        positive = labels >= 1
+        large = torch.where(positive & (side >= self.large_px))[0]
+        small = torch.where(positive & (side < self.large_px))[0]
+        large = large[torch.randperm(large.numel(), device=labels.device)[: share // 2]]
+        small = small[torch.randperm(small.numel(), device=labels.device)[: share - large.numel()]]
+        negative = torch.where(labels == 0)[0]
+        n_negative = min(negative.numel(), batch - large.numel() - small.numel())
+        negative = negative[torch.randperm(negative.numel(), device=labels.device)[:n_negative]]
+        return torch.cat([large, small, negative])
+
+
 def build_model(config: ModelConfig, image_size_px: int = 1024, load_imagenet: bool = True) -> MaskRCNN:
     """The crater Mask R-CNN. Images are never resized: ``image_size_px`` only sets the
     transform's nominal size, and :func:`set_image_size` follows each batch.
@@ -173,8 +377,10 @@ def build_model(config: ModelConfig, image_size_px: int = 1024, load_imagenet: b
     levels = ["0", "1", "2", "3"]
     anchors = AnchorGenerator(sizes=tuple((float(s),) for s in config.anchor_sizes_px),
                               aspect_ratios=(tuple(config.aspect_ratios),) * len(config.anchor_sizes_px))
-    box_pool = MultiScaleRoIAlign(featmap_names=levels, output_size=7, sampling_ratio=2)
-    mask_pool = MultiScaleRoIAlign(featmap_names=levels, output_size=14, sampling_ratio=2)
+    box_pool = MultiScaleRoIAlign(featmap_names=levels, output_size=7, sampling_ratio=2,
+                                  canonical_scale=config.roi_canonical_px)
+    mask_pool = MultiScaleRoIAlign(featmap_names=levels, output_size=14, sampling_ratio=2,
+                                   canonical_scale=config.roi_canonical_px)
     box_head = TwoMLPHead(channels * 7 * 7, config.box_head_dim)
     mask_layers = (config.mask_head_channels,) * config.mask_head_layers
     model = MaskRCNN(
@@ -192,6 +398,19 @@ def build_model(config: ModelConfig, image_size_px: int = 1024, load_imagenet: b
         mask_roi_pool=mask_pool, mask_head=MaskRCNNHeads(channels, mask_layers, 1),
         mask_predictor=MaskRCNNPredictor(mask_layers[-1], mask_layers[-1], NUM_CLASSES),
     )
+    stock = model.rpn
+    model.rpn = LevelAwareRPN(
+        anchors, stock.head, stock.proposal_matcher.high_threshold, stock.proposal_matcher.low_threshold,
+        stock.fg_bg_sampler.batch_size_per_image, stock.fg_bg_sampler.positive_fraction,
+        stock._pre_nms_top_n, stock._post_nms_top_n, stock.nms_thresh, stock.score_thresh,
+        level_reserve=config.rpn_level_reserve, level_batch=config.rpn_level_batch)
+    heads = model.roi_heads
+    model.roi_heads = SizeBalancedRoIHeads(
+        heads.box_roi_pool, heads.box_head, heads.box_predictor, heads.proposal_matcher.high_threshold,
+        heads.proposal_matcher.low_threshold, heads.fg_bg_sampler.batch_size_per_image,
+        heads.fg_bg_sampler.positive_fraction, heads.box_coder.weights, heads.score_thresh, heads.nms_thresh,
+        heads.detections_per_img, heads.mask_roi_pool, heads.mask_head, heads.mask_predictor,
+        large_px=config.roi_large_px)
     model.transform = KeepSizeTransform(image_size_px, image_size_px, list(IMAGE_MEAN), list(IMAGE_STD))
     return model
 

@@ -225,8 +225,10 @@ CATALOGUE = TableSchema(
 GT_ELLIPSES = TableSchema(
     "gt_ellipses", "gt_ellipses.parquet",
     # in_catalogue (issue 20): False for background craters of the moon world; absent in older
-    # datasets, where every row is a catalogue crater.
-    (_i("image_id"), _i("crater_id"), *_ELLIPSE, Column("in_catalogue", "bool", required=False)),
+    # datasets, where every row is a catalogue crater. contrast: how plainly the rendered image shows
+    # the crater (stella.geometry.visibility.label_contrast); NaN for labels made without images.
+    (_i("image_id"), _i("crater_id"), *_ELLIPSE, Column("in_catalogue", "bool", required=False),
+     _f("contrast", required=False, nan=True, low=0.0)),
     unique=("image_id", "crater_id"), checks=(_b_exceeds_a("a_px", "b_px"),))
 
 DETECTIONS = TableSchema(

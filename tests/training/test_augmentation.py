@@ -290,3 +290,34 @@ def test_the_contrast_test_spares_labels_at_least_below_px_across():
     assert not is_shown(image, small, 1.3) and not is_shown(image, large, 1.3)  # flat: neither is shown
     assert not is_shown(image, small, 1.3, below_px=24.0) and is_shown(image, large, 1.3, below_px=24.0)
     assert is_shown(image, small, 0.0) and not is_shown(image, None, 0.0)
+
+
+def test_crops_placed_around_large_craters_hold_one_whole(smoke_dataset):
+    from training.data import load_image
+
+    dataset = Dataset(smoke_dataset)
+    config = DataConfig(crop_px=64, samples_per_image=8, large_crater_crop_p=1.0, large_crater_px=24.0)
+    large = CraterDataset(dataset, "train", config, None)
+    rng = np.random.default_rng(0)
+    placed = 0
+    for image_id in large.image_ids:
+        image = load_image(dataset.image_path(int(image_id)))
+        patches = large._mask_patches(int(image_id), image)
+        fits = [(r0, c0, p.shape) for r0, c0, p, _ in patches if 24 <= max(p.shape) and max(p.shape) <= 64]
+        for _ in range(5):
+            y0, x0 = large._around_large_crater(int(image_id), image, 64, 64, 1.0, rng, (-1, -1))
+            if not fits:
+                assert (y0, x0) == (-1, -1)
+                continue
+            placed += 1
+            assert 0 <= y0 <= image.shape[0] - 64 and 0 <= x0 <= image.shape[1] - 64
+            assert any(y0 <= r0 and r0 + h <= y0 + 64 and x0 <= c0 and c0 + w <= x0 + 64 for r0, c0, (h, w) in fits)
+    assert placed >= 10
+
+    def has_large(target):
+        boxes = target["boxes"].numpy()
+        return bool((np.maximum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1]) >= 24.0).any())
+
+    uniform = CraterDataset(dataset, "train", DataConfig(crop_px=64, samples_per_image=8), None)
+    assert sum(has_large(large[i][1]) for i in range(len(large))) > sum(
+        has_large(uniform[i][1]) for i in range(len(uniform))) + 10

@@ -73,3 +73,105 @@ def test_more_than_100_detections_come_back(random_prediction):
     assert len(prediction) > 100  # torchvision's default box_detections_per_img is 100
     assert prediction.mask_probs.shape == (len(prediction), 28, 28)
     assert np.all(np.diff(prediction.scores) <= 0)  # sorted by descending score
+
+
+def _rpn_inputs(model, size=256, seed=0):
+    torch.manual_seed(seed)
+    images, _ = model.transform([torch.rand(3, size, size)])
+    features = model.backbone(images.tensors)
+    return images, features
+
+
+def test_level_aware_rpn_with_its_settings_off_proposes_what_the_stock_rpn_does():
+    from torchvision.models.detection.rpn import RegionProposalNetwork
+
+    model = build_model(ModelConfig(pretrained=False), image_size_px=256).eval()
+    images, features = _rpn_inputs(model)
+    with torch.no_grad():
+        ours, _ = model.rpn(images, features)
+        stock, _ = RegionProposalNetwork.forward(model.rpn, images, features)
+    assert torch.equal(ours[0], stock[0])
+
+
+def test_level_reserve_keeps_the_best_proposals_of_every_level_beside_the_best_overall():
+    model = build_model(ModelConfig(pretrained=False, rpn_level_reserve=5, rpn_post_nms_top_n_test=20),
+                        image_size_px=256).eval()
+    rpn = model.rpn
+    per_level = [300, 100]
+    # Level 0: 300 disjoint boxes, all more confident than level 1's 100 (so the global top 20 are all level 0).
+    xy = torch.arange(400, dtype=torch.float32) * 10
+    boxes = torch.stack([xy, xy, xy + 5, xy + 5], 1)[None]
+    logits = torch.cat([torch.linspace(5, 3, 300), torch.linspace(1, -1, 100)])[None]
+    kept, scores = rpn.filter_proposals(boxes, logits, [(5000, 5000)], per_level)
+    from_level_1 = kept[0][:, 0] >= 3000
+    assert kept[0].shape[0] == 25 and int(from_level_1.sum()) == 5
+    assert torch.allclose(scores[0][from_level_1], torch.sigmoid(logits[0, 300:305]))
+    rpn.level_reserve = 0
+    stock, _ = rpn.filter_proposals(boxes, logits, [(5000, 5000)], per_level)
+    assert stock[0].shape[0] == 20 and not bool((stock[0][:, 0] >= 3000).any())
+
+
+def test_level_batch_trains_anchors_of_every_level():
+    model = build_model(ModelConfig(pretrained=False, rpn_level_batch=16), image_size_px=256)
+    rpn = model.rpn
+    per_level = [1000, 40]
+    labels = torch.zeros(1040)
+    labels[:400] = 1.0          # level 0: many positives
+    labels[1000:1003] = 1.0     # level 1: three positives, 37 negatives
+    labels[1003:1010] = -1.0    # ignored anchors are never sampled
+    objectness = torch.zeros(1040, 1, requires_grad=True)
+    deltas = torch.zeros(1040, 4, requires_grad=True)
+    loss, _ = rpn._loss(objectness, deltas, [labels], [torch.zeros(1040, 4)], per_level)
+    loss.backward()
+    touched = objectness.grad.flatten() != 0
+    level_1 = touched[1000:]
+    # The stock sample (256 of 1040 anchors) alone reaches level 1 only by chance; the level sample
+    # adds all 3 positives and 13 negatives there, and never an ignored anchor.
+    assert bool(level_1[:3].all()) and int(level_1[10:].sum()) >= 13 and not bool(level_1[3:10].any())
+    pos, neg = rpn._sample_level(labels[1000:])
+    assert int(pos.sum()) == 3 and int(neg.sum()) == 13 and not bool((pos & neg).any())
+
+
+@pytest.mark.parametrize("canonical, side, level", [(224, 60.0, "0"), (56, 60.0, "2"), (56, 20.0, "0"),
+                                                     (56, 30.0, "1"), (56, 120.0, "3")])
+def test_roi_heads_pool_a_box_from_the_level_its_size_and_roi_canonical_px_choose(canonical, side, level):
+    from torchvision.ops import roi_align
+
+    model = build_model(ModelConfig(pretrained=False, roi_canonical_px=canonical), image_size_px=256).eval()
+    torch.manual_seed(0)
+    features = {name: torch.rand(1, 4, 256 // stride, 256 // stride)
+                for name, stride in (("0", 4), ("1", 8), ("2", 16), ("3", 32))}
+    box = torch.tensor([[100.0, 100.0, 100.0 + side, 100.0 + side]])
+    pooled = model.roi_heads.box_roi_pool(features, [box], [(256, 256)])
+    stride = {"0": 4, "1": 8, "2": 16, "3": 32}[level]
+    expected = roi_align(features[level], [box], output_size=7, spatial_scale=1.0 / stride, sampling_ratio=2,
+                         aligned=False)
+    assert torch.allclose(pooled, expected)
+
+
+def test_size_balanced_box_sampling_keeps_the_few_large_craters_positives():
+    model = build_model(ModelConfig(pretrained=False, roi_large_px=40.0, box_batch_size_per_image=64),
+                        image_size_px=256)
+    heads = model.roi_heads  # 64 boxes, a quarter (16) positive
+    labels = torch.cat([torch.ones(200), torch.ones(5), torch.zeros(500)]).long()
+    side = torch.cat([torch.full((200,), 10.0), torch.full((5,), 80.0), torch.full((500,), 30.0)])
+    keep = heads._sample(labels, side)
+    assert keep.numel() == 64 and keep.unique().numel() == 64
+    assert set(range(200, 205)) <= set(keep.tolist())          # every large positive (5 <= 16 / 2)
+    assert int((labels[keep] == 1).sum()) == 16                  # the positive share, topped up by small ones
+    many_large = torch.cat([torch.ones(30), torch.zeros(500)]).long()
+    keep = heads._sample(many_large, torch.cat([torch.full((30,), 80.0), torch.full((500,), 30.0)]))
+    assert int((many_large[keep] == 1).sum()) == 8               # large ones alone take half the share at most
+
+
+def test_size_balanced_heads_train_like_the_stock_ones_when_off():
+    model = build_model(ModelConfig(pretrained=False), image_size_px=128).train()
+    assert model.roi_heads.large_px == 0.0
+    image = torch.rand(3, 128, 128)
+    masks = torch.zeros(1, 128, 128, dtype=torch.uint8)
+    masks[0, 40:80, 40:80] = 1
+    target = {"boxes": torch.tensor([[40.0, 40.0, 80.0, 80.0]]), "labels": torch.ones(1, dtype=torch.int64),
+              "masks": masks}
+    losses = model([image], [target])
+    assert set(losses) == {"loss_classifier", "loss_box_reg", "loss_mask", "loss_objectness", "loss_rpn_box_reg"}
+    assert all(torch.isfinite(v) for v in losses.values())

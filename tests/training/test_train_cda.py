@@ -126,4 +126,7 @@ def test_the_moon_world_training_configs_load_with_their_augmentation_and_label_
     stage2 = load_train_config(configs / "train_cda_cpu_moon_stage2.yaml")
     assert stage2.init_checkpoint.endswith("stage1_best_epoch5.pt") and stage2.data.label_contrast_below_px == 24.0
     assert stage2.model == dataclasses.replace(stage1.model, rpn_pre_nms_top_n_train=3000,
-                                               rpn_post_nms_top_n_train=2000, box_batch_size_per_image=512)
+                                               rpn_post_nms_top_n_train=2000, box_batch_size_per_image=512,
+                                               rpn_level_reserve=300, rpn_level_batch=32, roi_canonical_px=56,
+                                               roi_large_px=40.0)
+    assert stage2.data.large_crater_crop_p == 0.4 and stage1.data.large_crater_crop_p == 0.0
