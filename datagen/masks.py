@@ -65,7 +65,7 @@ from stella.geometry import (
     rasterize_ellipse,
     rim_points_moon,
 )
-from stella.geometry.visibility import label_contrast
+from stella.geometry.visibility import contrast_test_applies, label_contrast
 from stella.io import atomic_write_json, atomic_write_table, build_manifest
 from stella.io.dataset import Dataset
 from stella.io.png import png_size_problem
@@ -454,34 +454,6 @@ def _json_ratio(value: float) -> float:
     return float(min(value, 1e9))
 
 
-def read_render(path: Path) -> np.ndarray:
-    """A rendered image as float grey levels in [0, 1] (8- or 16-bit PNG; colour averaged).
-
-    Parameters
-    ----------
-    path : pathlib.Path
-        The PNG file.
-
-    Returns
-    -------
-    image : numpy.ndarray of shape (H, W), float32
-        Grey levels over the full scale of the file's bit depth.
-
-    Raises
-    ------
-    stella.errors.InputError
-        When the file cannot be decoded.
-    """
-    import cv2  # heavy; only for labels of rendered images
-
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if image is None:
-        raise InputError(f"{path}: image cannot be decoded")
-    scale = 65535.0 if image.dtype == np.uint16 else 255.0
-    image = image.astype(np.float32) / scale
-    return image.mean(axis=2) if image.ndim == 3 else image
-
-
 def image_file_name(image_id: int) -> str:
     """``images/{image_id:06d}.png`` (docs/conventions.md), relative to the dataset folder.
 
@@ -513,21 +485,42 @@ def check_image_file(path: Path, camera: Camera) -> str | None:
     problem : str or None
         None, or the problem in one line.
     """
+    return read_image_file(path, camera)[1]
+
+
+def read_image_file(path: Path, camera: Camera) -> tuple[np.ndarray | None, str | None]:
+    """The image at ``path`` as grey levels, decoded once, or the problem that :func:`check_image_file` names.
+
+    Parameters
+    ----------
+    path : pathlib.Path
+        The image file.
+    camera : stella.geometry.Camera
+        Intrinsics (``width_px``, ``height_px``).
+
+    Returns
+    -------
+    image : numpy.ndarray of shape (H, W), float32, or None
+        The pixel values (colour channels averaged); None when there is a problem.
+    problem : str or None
+        None, or the problem in one line.
+    """
     import cv2  # heavy, optional
 
     if not path.is_file():
-        return "missing"
+        return None, "missing"
     if path.suffix.lower() == ".png":
         # Structure first: a damaged PNG never reaches libpng, which would print its own error line.
         _, problem = png_size_problem(path, camera.width_px, camera.height_px)
         if problem is not None:
-            return problem
+            return None, problem
     image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if image is None:
-        return "not a readable image"
+        return None, "not a readable image"
     if image.shape[:2] != (camera.height_px, camera.width_px):
-        return f"size {image.shape[1]}x{image.shape[0]} px, camera.json says {camera.width_px}x{camera.height_px}"
-    return None
+        return None, f"size {image.shape[1]}x{image.shape[0]} px, camera.json says {camera.width_px}x{camera.height_px}"
+    image = image.astype(np.float32)
+    return (image.mean(axis=2) if image.ndim == 3 else image), None
 
 
 @dataclass(frozen=True)
@@ -575,32 +568,25 @@ def _mask_item(item: tuple[int, np.ndarray, np.ndarray]) -> tuple[int, str | Non
     camera, config = _WORKER["camera"], _WORKER["config"]
     image = None
     if _WORKER["images_dir"] is not None:
-        path = Path(_WORKER["images_dir"]) / f"{image_id:06d}.png"
-        problem = check_image_file(path, camera)
+        image, problem = read_image_file(Path(_WORKER["images_dir"]) / f"{image_id:06d}.png", camera)
         if problem is not None:
             return image_id, problem, None
-        image = read_render(path) if config.coco_masks else None
     truth = image_ground_truth(_WORKER["catalogue"], position, R, camera, config, _WORKER["terrain"],
                                world=_WORKER.get("world"))
     if not config.coco_masks:
         return image_id, None, ([], np.ones(truth.crater_id.shape[0], dtype=bool), truth, None)
     anns, kept = coco_annotations_for_image(image_id, truth.crater_id, truth.ellipses, camera, first_annotation_id=1,
                                             in_catalogue=truth.in_catalogue, image=image)
+    _count(truth.rejected, REJECT_EMPTY_MASK, int((~kept).sum()))
     contrast = np.full(truth.crater_id.shape[0], np.nan)
     if image is not None:
         contrast[kept] = [ann["contrast"] for ann in anns]
-        if config.min_label_contrast > 0:
-            long_side = np.array([max(ann["bbox"][2], ann["bbox"][3]) for ann in anns])
-            exempt = (long_side >= config.label_contrast_below_px if config.label_contrast_below_px is not None
-                      else np.zeros(len(anns), dtype=bool))
-            shown = exempt | (contrast[kept] >= config.min_label_contrast)
-            truth.rejected[REJECT_NOT_SHOWN] = int((~shown).sum())
-            rows = np.flatnonzero(kept)
-            kept = kept.copy()
-            kept[rows[~shown]] = False
-            anns = [ann for ann, keep in zip(anns, shown) if keep]
-            for k, ann in enumerate(anns):
-                ann["id"] = 1 + k
+        tested = contrast_test_applies([max(ann["bbox"][2], ann["bbox"][3]) for ann in anns],
+                                       config.min_label_contrast, config.label_contrast_below_px)
+        shown = ~tested | (contrast[kept] >= config.min_label_contrast)
+        _count(truth.rejected, REJECT_NOT_SHOWN, int((~shown).sum()))
+        kept[np.flatnonzero(kept)[~shown]] = False
+        anns = [ann for ann, keep in zip(anns, shown) if keep]
     return image_id, None, (anns, kept, truth, contrast)
 
 
@@ -681,7 +667,6 @@ def write_ground_truth(out_dir: str | Path, poses: PoseSet, camera: Camera, cata
             rejected[name] = rejected.get(name, 0) + n
         for k, ann in enumerate(anns):  # annotation ids run over the whole file
             ann["id"] = len(annotations) + 1 + k
-        _count(rejected, REJECT_EMPTY_MASK, int((~kept).sum()) - truth.rejected.get(REJECT_NOT_SHOWN, 0))
         annotations.extend(anns)
         images.append({"id": image_id, "file_name": image_file_name(image_id),
                        "width": camera.width_px, "height": camera.height_px})

@@ -20,7 +20,7 @@ import torch
 from pycocotools import mask as mask_utils
 
 from stella.errors import InputError
-from stella.geometry.visibility import label_contrast, mask_patch
+from stella.geometry.visibility import contrast_test_applies, label_contrast, mask_patch
 from stella.io.dataset import Dataset
 from stella.io.png import check_image_file
 from training.config import AugmentConfig, DataConfig
@@ -355,7 +355,7 @@ def is_shown(image: np.ndarray, found: tuple[int, int, np.ndarray] | None, min_c
     """
     if found is None:
         return False
-    if min_contrast <= 0 or (below_px is not None and max(found[2].shape) >= below_px):
+    if not contrast_test_applies(max(found[2].shape), min_contrast, below_px):
         return True
     return label_contrast(image, *found) >= min_contrast
 

@@ -56,6 +56,6 @@ from stella.geometry.rotations import (
     rotation_matrix_z,
 )
 from stella.geometry.scenes import SyntheticScene, make_scene
-from stella.geometry.visibility import label_contrast, mask_patch
+from stella.geometry.visibility import contrast_test_applies, label_contrast, mask_patch
 
 __all__ = [name for name in dir() if not name.startswith("_")]

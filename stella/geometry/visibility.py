@@ -72,3 +72,32 @@ def label_contrast(image: np.ndarray, row0: int, col0: int, patch: np.ndarray) -
     if spread_out <= 0:
         return math.inf if spread_in > 0 else 0.0
     return spread_in / spread_out
+
+
+def contrast_test_applies(long_side_px, min_contrast: float, below_px: float | None = None) -> np.ndarray:
+    """Whether a label must pass the contrast test to be kept (else it is kept as it is).
+
+    The test applies when there is one (``min_contrast`` > 0) and the label's box is smaller than
+    ``below_px`` on its longer side (None: at any size): a large crater's interior holds other
+    craters and texture, so the ratio says less about it.
+
+    Parameters
+    ----------
+    long_side_px : float or array_like
+        The longer side of each label's mask box, px.
+    min_contrast : float
+        The :func:`label_contrast` threshold; 0 means no test.
+    below_px : float or None, optional
+        The test applies to boxes smaller than this only.
+
+    Returns
+    -------
+    numpy.ndarray of bool
+        The shape of ``long_side_px``.
+    """
+    long_side = np.asarray(long_side_px, dtype=float)
+    if min_contrast <= 0:
+        return np.zeros(long_side.shape, dtype=bool)
+    if below_px is None:
+        return np.ones(long_side.shape, dtype=bool)
+    return long_side < below_px
