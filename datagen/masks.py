@@ -470,26 +470,8 @@ def image_file_name(image_id: int) -> str:
     return f"images/{int(image_id):06d}.png"
 
 
-def check_image_file(path: Path, camera: Camera) -> str | None:
-    """None if ``path`` is a readable greyscale image of the camera's size, else the problem (one line).
-
-    Parameters
-    ----------
-    path : pathlib.Path
-        The image file.
-    camera : stella.geometry.Camera
-        Intrinsics (``width_px``, ``height_px``).
-
-    Returns
-    -------
-    problem : str or None
-        None, or the problem in one line.
-    """
-    return read_image_file(path, camera)[1]
-
-
 def read_image_file(path: Path, camera: Camera) -> tuple[np.ndarray | None, str | None]:
-    """The image at ``path`` as grey levels, decoded once, or the problem that :func:`check_image_file` names.
+    """The image at ``path`` as grey levels, or why it cannot be used (missing, damaged, the wrong size).
 
     Parameters
     ----------
