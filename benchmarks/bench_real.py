@@ -40,7 +40,7 @@ sys.path.insert(0, str(ROOT))
 
 from stella.errors import InputError  # noqa: E402
 from stella.io import atomic_write_json  # noqa: E402
-from training.checkpoint import ellipse_offsets, load_detector  # noqa: E402
+from training.checkpoint import image_offsets, load_detector  # noqa: E402
 from training.data import read_grey_image  # noqa: E402
 from training.tiles import (  # noqa: E402
     DEFAULT_OVERLAP_PX,
@@ -245,7 +245,7 @@ def main(argv: list[str] | None = None) -> int:
         threshold = float(ckpt.get("threshold", 0.5)) if args.threshold is None else float(args.threshold)
         if not 0 <= threshold <= 1:
             raise InputError(f"--threshold, {threshold!r}: must lie in [0, 1]")
-        bias = np.asarray(ellipse_offsets(ckpt, None), dtype=float)  # no Sun geometry for real mosaics
+        bias = np.asarray(image_offsets(ckpt, None), dtype=float)  # no Sun geometry for real mosaics
         result = {"checkpoint": str(args.checkpoint), "threshold": threshold,
                   "threshold_source": "given" if args.threshold is not None else "checkpoint",
                   "training": args.label, "tile": args.tile, "overlap": args.overlap}

@@ -30,7 +30,7 @@ from stella.io import atomic_write_json, atomic_write_table, build_manifest, sha
 from stella.io.dataset import Dataset
 from stella.io.png import check_image_file
 from stella.io.runner import hold_output, remove_chunks, run_items
-from training.checkpoint import ellipse_offsets, load_checkpoint, load_detector
+from training.checkpoint import image_offsets, load_checkpoint, load_detector
 from training.data import load_image, read_grey_image
 from training.evaluation import evaluate_checkpoint
 from training.inference import (  # noqa: F401 (MIN_SEMI_MINOR_PX and sun_in_images re-exported)
@@ -251,7 +251,7 @@ def _detect_task(item: tuple[int, str, float, tuple]) -> tuple[int, np.ndarray, 
         return int(image_id), ellipses, scores, time.perf_counter() - started
     image = load_image(path)
     started = time.perf_counter()
-    prediction = predict(_WORKER["model"], [image], device=_WORKER["device"])[0].above(threshold)
+    prediction = predict(_WORKER["model"], [image], device=_WORKER["device"], min_score=threshold)[0]
     seconds = time.perf_counter() - started
     ellipses, scores = prediction_to_ellipses(prediction, np.asarray(offsets, dtype=float))
     return int(image_id), ellipses, scores, seconds
@@ -379,6 +379,15 @@ class DetectionPlan:
     chunk_size: int = CHUNK_IMAGES  # images per part file
 
 
+def _as_tuple(offsets: np.ndarray) -> tuple:
+    """An image's calibration offsets as plain floats: ``(x, y, a, b)``, or one such row per size bin
+    (:func:`training.checkpoint.image_offsets`), for the task tuples and their key."""
+    offsets = np.asarray(offsets, dtype=float)
+    if offsets.ndim == 1:
+        return tuple(float(v) for v in offsets)
+    return tuple(tuple(float(v) for v in row) for row in offsets)
+
+
 def plan_detection(checkpoint: str | Path, items: Sequence[tuple[int, Path]], out: str | Path,
                    threshold: float | None = None, device: str = "cpu",
                    sun: dict[int, tuple[float, float, float]] | None = None,
@@ -427,8 +436,8 @@ def plan_detection(checkpoint: str | Path, items: Sequence[tuple[int, Path]], ou
     if not 0.0 <= threshold <= 1.0:
         raise InputError(f"--threshold, value {threshold!r}: must lie in [0, 1]")
     sun = sun or {}
-    tasks = [(int(image_id), str(path), float(threshold),
-              tuple(float(v) for v in ellipse_offsets(ckpt, sun.get(int(image_id))))) for image_id, path in items]
+    tasks = [(int(image_id), str(path), float(threshold), _as_tuple(image_offsets(ckpt, sun.get(int(image_id)))))
+             for image_id, path in items]
     offsets_sha = hashlib.sha256(repr([task[3] for task in tasks]).encode()).hexdigest()
     key = {"checkpoint": sha256_file(checkpoint), "threshold": threshold, "images": images_key(items, image_size),
            "device": device, "ellipse_fit": ELLIPSE_FIT, "ellipse_offsets": offsets_sha,

@@ -91,7 +91,7 @@ class IdentifyConfig:
     #: craters count as expected in view if their image is no smaller than this quantile of the detections'
     #: semi-minor axes (the detector's completeness)
     expected_size_quantile: float = bounded(0.1, gt=0, le=1)
-    completeness_margin: float = bounded(0.5, ge=0)  # drop detections smaller than this x the catalogue's completeness limit seen
+    completeness_margin: float = bounded(1.0, ge=0)  # drop detections smaller than this x the catalogue's completeness limit seen
     #                                   from the prior (0: keep all)
     time_budget_s: float = bounded(20.0, ge=0)      # stop the search after this long (0: no limit)
     range_scan: float = bounded(0.04, ge=0)         # where chance dominates within epsilon, also scan the range along the anchor's

@@ -41,7 +41,7 @@ from stella.errors import InputError
 from stella.geometry import rasterize_ellipse
 from stella.io import atomic_write_json, build_manifest, read_json, sha256_file
 from stella.io.dataset import Dataset
-from training.checkpoint import checkpoint_config, ellipse_bias, export_checkpoint, load_checkpoint, load_detector
+from training.checkpoint import checkpoint_config, export_checkpoint, image_offsets, load_checkpoint, load_detector
 from training.config import TrainConfig
 from training.data import read_grey_image
 from training.tiles import DEFAULT_OVERLAP_PX, DEFAULT_TILE_PX, detect_in_tiles
@@ -174,7 +174,7 @@ def pseudo_labels(checkpoint: Path, files: Sequence[Path], config: AdaptConfig, 
         if previous.get("key") == key:
             return previous
     model = load_detector(checkpoint)[0]
-    bias = ellipse_bias(ckpt)  # the checkpoint's calibration, as `stella detect` applies it
+    bias = image_offsets(ckpt)  # the checkpoint's calibration, as `stella detect --images` applies it
     images = []
     for path, digest in zip(files, tqdm(digests, desc="pseudo-labels", unit="image", disable=not progress)):
         grey = read_grey_image(path)

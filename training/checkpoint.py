@@ -28,7 +28,7 @@ from stella.errors import ConfigError, InputError
 from stella.geometry import canonical_ellipses
 from stella.io import atomic_write_bytes, atomic_write_text, git_commit, no_space_error, read_json, sha256_file
 from training.config import TrainConfig
-from training.model import build_model
+from training.model import build_model, fold_batchnorm
 
 CHECKPOINT_FORMAT = "stella-cda-1"
 #: The ellipse parameters a calibration corrects, in the order of the detections schema.
@@ -302,31 +302,39 @@ def _check_ellipse_bias(path, bias: Any) -> None:
     for key in ("true_positives", "images"):
         if key in bias:
             _check_count(path, f"ellipse_bias.{key}", bias[key])
-    for key in ("dataset", "split"):
+    for key in ("dataset", "split", "labels"):
         if key in bias and not isinstance(bias[key], str):
             raise _bad(path, f"ellipse_bias.{key}", bias[key], "expected a string")
-    table = bias.get("by_solar_angle")
+    _check_bias_table(path, bias.get("by_solar_angle"), "by_solar_angle", "edges_deg", (0.0, 180.0),
+                      ("along_sun_px", "across_sun_px", "a_px", "b_px"), "solar-angle")
+    _check_bias_table(path, bias.get("by_size"), "by_size", "edges_px", (0.0, math.inf),
+                      ("x_px", "y_px", "along_sun_px", "across_sun_px", "a_px", "b_px"), "size")
+
+
+def _check_bias_table(path, table: Any, name: str, edges_key: str, edge_range: tuple[float, float],
+                      columns: tuple[str, ...], kind: str) -> None:
+    """One binned part of the ellipse calibration: increasing edges, one bounded value per bin and column."""
     if table is None:
         return
-    where = "ellipse_bias.by_solar_angle"
+    where = f"ellipse_bias.{name}"
     if not isinstance(table, Mapping):
         raise _bad(path, where, table, "expected a mapping of per-bin lists")
-    edges = table.get("edges_deg")
+    edges = table.get(edges_key)
     if not isinstance(edges, list) or len(edges) < 2:
-        raise _bad(path, f"{where}.edges_deg", edges, "expected a list of at least 2 bin edges, deg")
-    values = [_check_number(path, f"{where}.edges_deg[{k}]", e, 0.0, 180.0) for k, e in enumerate(edges)]
+        raise _bad(path, f"{where}.{edges_key}", edges, "expected a list of at least 2 bin edges")
+    values = [_check_number(path, f"{where}.{edges_key}[{k}]", e, *edge_range) for k, e in enumerate(edges)]
     if any(b <= a for a, b in zip(values, values[1:])):
-        raise _bad(path, f"{where}.edges_deg", edges, "the bin edges must increase")
+        raise _bad(path, f"{where}.{edges_key}", edges, "the bin edges must increase")
     bins = len(edges) - 1
-    for key in ("along_sun_px", "across_sun_px", "a_px", "b_px", "true_positives"):
+    for key in (*columns, "true_positives"):
         column = table.get(key)
         if not isinstance(column, list) or len(column) != bins:
-            raise _bad(path, f"{where}.{key}", column, f"expected one value per solar-angle bin ({bins})")
+            raise _bad(path, f"{where}.{key}", column, f"expected one value per {kind} bin ({bins})")
         for k, value in enumerate(column):
             if key == "true_positives":
                 _check_count(path, f"{where}.{key}[{k}]", value)
             else:
-                _check_number(path, f"{where}.{key}[{k}]", value, -limit, limit)
+                _check_number(path, f"{where}.{key}[{k}]", value, -MAX_ELLIPSE_BIAS_PX, MAX_ELLIPSE_BIAS_PX)
 
 
 def checkpoint_config(checkpoint: dict[str, Any], source: str | Path = "checkpoint") -> TrainConfig:
@@ -626,6 +634,45 @@ def ellipse_offsets(checkpoint: dict[str, Any], sun: tuple[float, float, float] 
                                float(table["a_px"][k]), float(table["b_px"][k])])
 
 
+def image_offsets(checkpoint: dict[str, Any], sun: tuple[float, float, float] | None = None) -> np.ndarray:
+    """Everything one image's ellipses get subtracted: :func:`ellipse_offsets`, by crater size where
+    the calibration has a ``by_size`` table.
+
+    Parameters
+    ----------
+    checkpoint : dict of str to Any
+        The checkpoint holding the calibration (``ellipse_bias``).
+    sun : tuple of (float, float, float) or None, optional
+        As :func:`ellipse_offsets`.
+
+    Returns
+    -------
+    offsets : numpy.ndarray of shape (4,) or (K, 5)
+        ``[x, y, a, b]`` px without a size table; with one, a row ``[a_min_px, x, y, a, b]`` per
+        size bin (increasing ``a_min_px``, the first 0): an ellipse whose fitted semi-major axis is
+        at least ``a_min_px`` and below the next row's gets that row (:func:`apply_ellipse_bias`).
+        A size row's centre part is its along/across-Sun error turned into the image where the
+        image's Sun is known, else its image-frame error.
+    """
+    offsets = ellipse_offsets(checkpoint, sun)
+    table = (checkpoint.get("ellipse_bias") or {}).get("by_size")
+    if not table:
+        return offsets
+    lit = sun is not None and bool(np.all(np.isfinite(sun)))
+    ux, uy = (float(sun[0]), float(sun[1])) if lit else (0.0, 0.0)
+    edges = [float(e) for e in table["edges_px"]]
+    rows = [[0.0, *offsets]]  # below the first edge: no size row
+    for k, lo in enumerate(edges[:-1]):
+        if lit:
+            along, across = float(table["along_sun_px"][k]), float(table["across_sun_px"][k])
+            centre = [along * ux - across * uy, along * uy + across * ux]
+        else:
+            centre = [float(table["x_px"][k]), float(table["y_px"][k])]
+        rows.append([lo, *(offsets + np.array([*centre, float(table["a_px"][k]), float(table["b_px"][k])]))])
+    rows.append([edges[-1], *offsets])  # beyond the last edge: none either
+    return np.array(rows, dtype=float)
+
+
 def apply_ellipse_bias(ellipses: np.ndarray, bias: np.ndarray) -> np.ndarray:
     """Ellipses (N, 5) ``[x, y, a, b, theta]`` with a calibration ``[x, y, a, b]`` subtracted.
 
@@ -636,8 +683,9 @@ def apply_ellipse_bias(ellipses: np.ndarray, bias: np.ndarray) -> np.ndarray:
     ----------
     ellipses : numpy.ndarray of shape (N, 5)
         ``[x_px, y_px, a_px, b_px, theta_rad]`` in the image frame (px, radians).
-    bias : numpy.ndarray of shape (4,)
-        ``[x, y, a, b]`` to subtract, px (:func:`ellipse_offsets`).
+    bias : numpy.ndarray of shape (4,) or (K, 5)
+        ``[x, y, a, b]`` to subtract, px (:func:`ellipse_offsets`), or one row ``[a_min_px, x, y,
+        a, b]`` per size bin (:func:`image_offsets`), chosen by each ellipse's own semi-major axis.
 
     Returns
     -------
@@ -645,13 +693,20 @@ def apply_ellipse_bias(ellipses: np.ndarray, bias: np.ndarray) -> np.ndarray:
         The corrected ellipses, a new array.
     """
     out = np.array(ellipses, dtype=float, copy=True).reshape(-1, 5)
-    if not np.any(bias):
+    bias = np.asarray(bias, dtype=float)
+    if bias.ndim == 2:
+        row = np.clip(np.searchsorted(bias[:, 0], out[:, 2], side="right") - 1, 0, bias.shape[0] - 1)
+        shift = bias[row, 1:]
+    else:
+        shift = bias.reshape(1, 4)
+    if not np.any(shift):
         return out
-    out[:, :4] -= np.asarray(bias, dtype=float)
+    out[:, :4] -= shift
     return canonical_ellipses(out, min_axis_px=1e-3)
 
 
-def load_detector(path: str | Path, device: str | torch.device = "cpu") -> tuple[torch.nn.Module, dict[str, Any]]:
+def load_detector(path: str | Path, device: str | torch.device = "cpu",
+                  fold: bool = True) -> tuple[torch.nn.Module, dict[str, Any]]:
     """The detector of a checkpoint, in eval mode on ``device`` (float32), and the checkpoint.
 
     Parameters
@@ -660,6 +715,10 @@ def load_detector(path: str | Path, device: str | torch.device = "cpu") -> tuple
         The checkpoint file.
     device : str or torch.device, default "cpu"
         Where the network is moved.
+    fold : bool, default True
+        Fold the backbone's batch norms into its convolutions (:func:`training.model.fold_batchnorm`:
+        the same detections, about half the backbone's time); False keeps the checkpoint's layout
+        (a network to train or save).
 
     Returns
     -------
@@ -676,6 +735,8 @@ def load_detector(path: str | Path, device: str | torch.device = "cpu") -> tuple
     checkpoint = load_checkpoint(path)
     model = detector_from_checkpoint(checkpoint, path)
     model.to(device).eval()
+    if fold:
+        fold_batchnorm(model)
     return model, checkpoint
 
 
@@ -863,15 +924,25 @@ def _calibration_text(checkpoint: dict[str, Any]) -> str:
     if not bias:
         return "none"
     values = ", ".join(f"{k[0]} {bias.get(k, 0.0):+.3f}" for k in ELLIPSE_BIAS_FIELDS)
-    text = (f"{values} px subtracted (median error of {bias.get('true_positives')} true positives on "
+    of = {"catalogue": " of catalogue craters", "all": " (catalogue and background craters)"}.get(bias.get("labels"), "")
+    text = (f"{values} px subtracted (median error of {bias.get('true_positives')} true positives{of} on "
             f"`{bias.get('dataset')}`, split {bias.get('split')}, at threshold {bias.get('threshold', float('nan')):.2f})")
     table = bias.get("by_solar_angle")
     if table:
         edges = table["edges_deg"]
         rows = "; ".join(f"{edges[k]:g}-{edges[k + 1]:g} deg: along {table['along_sun_px'][k]:+.2f}, across "
                          f"{table['across_sun_px'][k]:+.2f}, a {table['a_px'][k]:+.2f}, b {table['b_px'][k]:+.2f} "
-                         f"({table['true_positives'][k]})" for k in range(len(edges) - 1))
+                         f"({table['true_positives'][k]})" for k in range(len(edges) - 1) if table['true_positives'][k])
         text += f"; and by solar angle, px (true positives): {rows}"
+    table = bias.get("by_size")
+    if table:
+        edges = table["edges_px"]
+        rows = "; ".join(f"a {edges[k]:g}-{edges[k + 1]:g} px: along {table['along_sun_px'][k]:+.2f}, across "
+                         f"{table['across_sun_px'][k]:+.2f} (x {table['x_px'][k]:+.2f}, y {table['y_px'][k]:+.2f} "
+                         f"without a Sun), a {table['a_px'][k]:+.2f}, b {table['b_px'][k]:+.2f} "
+                         f"({table['true_positives'][k]})"
+                         for k in range(len(edges) - 1) if table['true_positives'][k])
+        text += f"; and by the fit's semi-major axis, px (true positives): {rows}"
     return text
 
 

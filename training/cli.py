@@ -123,6 +123,8 @@ def calibrate_command(
     out: Path = out_option("file", "the calibrated checkpoint (may be --checkpoint itself)"),
     split: str = typer.Option("val", "--split", help="train, val, test or all."),
     limit: Optional[int] = typer.Option(None, "--limit", help="At most this many images of the split."),
+    labels: str = typer.Option("catalogue", "--labels", help="catalogue: true positives of catalogue craters only "
+                               "(the craters navigation matches); all: background craters too."),
     device: str = device_option(),
     workers: int = workers_option(),
     executor: str = executor_option(),
@@ -138,18 +140,24 @@ def calibrate_command(
         inputs.update(dataset_inputs(folder, "--dataset" if len(dataset) == 1 else f"--dataset #{k + 1}"))
     check_output_outside_inputs(out, inputs, flag="--out")
     bias = calibrate_checkpoint(checkpoint, dataset, out, split=split, limit=limit, device=device,
-                                progress=progress, workers=workers, executor=executor, ray_address=ray_address)
-    typer.echo(f"ellipse bias over {bias['true_positives']} true positives of {bias['images']} images: "
+                                progress=progress, workers=workers, executor=executor, ray_address=ray_address,
+                                labels=labels)
+    of = " of catalogue craters" if labels == "catalogue" else ""
+    typer.echo(f"ellipse bias over {bias['true_positives']} true positives{of} of {bias['images']} images: "
                + ", ".join(f"{k} {bias[k]:+.3f}" for k in ("x_px", "y_px", "a_px", "b_px"))
                + f" px; stella detect subtracts it -> {out}")
-    table = bias.get("by_solar_angle")
-    if table:
-        edges = table["edges_deg"]
-        for k in range(len(edges) - 1):
+    for name, edges_key, line in (
+            ("by_solar_angle", "edges_deg",
+             lambda t, k, lo, hi: f"  solar angle {lo:g}-{hi:g} deg ({t['true_positives'][k]} true positives): "
+                                  f"along-Sun {t['along_sun_px'][k]:+.3f}, across {t['across_sun_px'][k]:+.3f}, "),
+            ("by_size", "edges_px",
+             lambda t, k, lo, hi: f"  fitted a {lo:g}-{hi:g} px ({t['true_positives'][k]} true positives): "
+                                  f"along-Sun {t['along_sun_px'][k]:+.3f}, across {t['across_sun_px'][k]:+.3f} "
+                                  f"(x {t['x_px'][k]:+.3f}, y {t['y_px'][k]:+.3f} without a Sun), ")):
+        table = bias.get(name)
+        for k, (lo, hi) in enumerate(zip((table or {}).get(edges_key, [])[:-1], (table or {}).get(edges_key, [])[1:])):
             if table["true_positives"][k]:
-                typer.echo(f"  solar angle {edges[k]:g}-{edges[k + 1]:g} deg ({table['true_positives'][k]} true "
-                           f"positives): along-Sun {table['along_sun_px'][k]:+.3f}, across {table['across_sun_px'][k]:+.3f}, "
-                           f"a {table['a_px'][k]:+.3f}, b {table['b_px'][k]:+.3f} px")
+                typer.echo(line(table, k, lo, hi) + f"a {table['a_px'][k]:+.3f}, b {table['b_px'][k]:+.3f} px")
 
 
 @app.command("export")

@@ -35,6 +35,7 @@ from training.checkpoint import (
     disk_full_as_input_error,
     ellipse_bias,
     ellipse_offsets,
+    image_offsets,
     load_checkpoint,
     load_detector,
     save_checkpoint,
@@ -54,6 +55,12 @@ PAPER_TABLE3 = {
 }
 SOLAR_BINS_DEG = (0.0, 30.0, 45.0, 60.0, 75.0, 90.0, 180.0)
 SIZE_BINS_PX = (0.0, 5.0, 10.0, 20.0, 50.0, math.inf)
+#: The size bins of the calibration (fitted semi-major axis, px; x1.5 steps): a detector's axis and
+#: centre errors grow with the crater (the moon-world detector's masks of craters of 20 px and more
+#: fell 16 % short of their rims), which a constant cannot follow.
+CALIBRATION_SIZE_EDGES_PX = (4.0, 6.0, 9.0, 13.5, 20.25, 30.4, 45.6, 68.3, 102.5)
+#: A size bin of the calibration needs this many true positives; fewer leave it at zero.
+MIN_SIZE_BIN_TRUE_POSITIVES = 50
 DEFAULT_THRESHOLDS = tuple(round(0.05 * k, 2) for k in range(1, 20))
 
 
@@ -122,15 +129,16 @@ def _evaluate_prediction(image_id: int):
         fit = predicted_ellipse(prediction.mask_probs[d], prediction.boxes[d], prediction.image_size)
         if fit is not None:
             fits[d] = fit
+    in_catalogue = np.array([bool(a.get("in_catalogue", True)) for a in anns], dtype=bool)
     return {"image_id": int(image_id), "scores": prediction.scores, "matched": matched, "gt": gt_ell,
-            "fits": fits, "n_gt": len(rles), "seconds": seconds}, prediction
+            "in_catalogue": in_catalogue, "fits": fits, "n_gt": len(rles), "seconds": seconds}, prediction
 
 
 def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: str = "test",
                         out: str | Path | None = None, threshold: float | None = None, limit: int | None = None,
                         device: str = "cpu", progress: bool = True, thresholds=DEFAULT_THRESHOLDS,
                         workers: int = 1, executor: str = "process", ray_address: str | None = None,
-                        threads: int | None = 1, samples: list | None = None,
+                        threads: int | None = 1, samples: list | None = None, samples_catalogue_only: bool = False,
                         detection_plan: Any = None, detections: list | None = None) -> dict:
     """Evaluate a detector checkpoint on a dataset split; returns (and writes) the report dict.
 
@@ -168,8 +176,12 @@ def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: 
         Torch threads per worker (None: torch's default).
     samples : list, optional
         if a list, it is extended with one row per true positive at the threshold,
-        ``[dx, dy, da, db, ux, uy, solar_deg]``: the uncorrected fit's errors (px) and its image's
-        Sun (:func:`training.inference.sun_in_images`), what :func:`calibrate_checkpoint` fits.
+        ``[dx, dy, da, db, ux, uy, solar_deg, a_px]``: the uncorrected fit's errors (px), its image's
+        Sun (:func:`training.inference.sun_in_images`) and its semi-major axis (px), what
+        :func:`calibrate_checkpoint` fits.
+    samples_catalogue_only : bool
+        ``samples`` only of true positives whose label is a catalogue crater (``in_catalogue``;
+        a label without the key counts as one).
     detection_plan : optional
         A detection run laid out by :func:`stella.detect.plan_detection` for exactly the images
         this evaluates (``tasks``, ``key``, ``chunk_dir``, ``threshold``): the same network runs
@@ -216,7 +228,8 @@ def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: 
     report["recall_by_size"] = _recall_by_size(records, t)
     errors, raw_rows = _true_positive_errors(records, t, ckpt, sun)
     if samples is not None:
-        samples.extend(raw_rows)
+        samples.extend(_true_positive_errors(records, t, ckpt, sun, catalogue_only=True)[1]
+                       if samples_catalogue_only else raw_rows)
     bias_raw = _ellipse_bias_raw(raw_rows)
     if bias_raw is not None:
         report["ellipse_bias_raw_px"] = bias_raw
@@ -326,19 +339,25 @@ def _recall_by_size(records: list[dict], t: float) -> list[dict]:
             for k, (g, f) in size_rows.items()]
 
 
-def _true_positive_errors(records: list[dict], t: float, ckpt: dict, sun: dict) -> tuple[list, list]:
+def _true_positive_errors(records: list[dict], t: float, ckpt: dict, sun: dict,
+                          catalogue_only: bool = False) -> tuple[list, list]:
     """The ellipse errors of the true positives at threshold ``t``: rows ``[centre, da, db, angle, a, dx, dy]``
-    of the fits as ``stella detect`` writes them (calibrated), and rows ``[dx, dy, da, db, ux, uy, solar]``
-    of the uncorrected fits (px, rad, deg)."""
+    of the fits as ``stella detect`` writes them (calibrated), and rows ``[dx, dy, da, db, ux, uy, solar, a]``
+    of the uncorrected fits (px, rad, deg; ``a`` the fit's semi-major axis); ``catalogue_only``: of catalogue
+    craters' labels only."""
     errors, raw_rows = [], []
     for rec in records:
         _, tp_mask = _at_threshold(rec, t)
         image_sun = sun.get(rec["image_id"])
-        offsets = ellipse_offsets(ckpt, image_sun)
+        offsets = image_offsets(ckpt, image_sun)
+        in_catalogue = rec.get("in_catalogue")
         for d in np.flatnonzero(tp_mask):
+            if catalogue_only and in_catalogue is not None and not in_catalogue[rec["matched"][d]]:
+                continue
             raw, gt = rec["fits"][d], rec["gt"][rec["matched"][d]]
             if np.isfinite(raw).all() and np.isfinite(gt).all():
-                raw_rows.append([*(raw[:4] - gt[:4]), *(image_sun if image_sun is not None else (np.nan,) * 3)])
+                raw_rows.append([*(raw[:4] - gt[:4]), *(image_sun if image_sun is not None else (np.nan,) * 3),
+                                 raw[2]])
                 fit = apply_ellipse_bias(raw[None], offsets)[0]  # as stella detect writes it
                 errors.append([math.hypot(fit[0] - gt[0], fit[1] - gt[1]), fit[2] - gt[2], fit[3] - gt[3],
                                _angle_error(fit[4], gt[4]) if gt[2] / gt[3] > 1.2 else np.nan, gt[2],
@@ -348,7 +367,7 @@ def _true_positive_errors(records: list[dict], t: float, ckpt: dict, sun: dict) 
 
 def _ellipse_bias_raw(raw_rows: list) -> dict | None:
     """What ``train calibrate`` stores: the median error of the uncorrected fits (None without any)."""
-    raw = np.array(raw_rows, dtype=float).reshape(-1, 7)[:, :4]
+    raw = np.array(raw_rows, dtype=float).reshape(-1, 8)[:, :4]
     if not raw.shape[0]:
         return None
     return {**{k: float(v) for k, v in zip(ELLIPSE_BIAS_FIELDS, np.median(raw, axis=0))},
@@ -398,7 +417,7 @@ def _write_report(report: dict, out: Path, checkpoint: str | Path, dataset: Data
 def calibrate_checkpoint(checkpoint: str | Path, dataset_dirs: str | Path | Sequence[str | Path], out: str | Path,
                          split: str = "val", limit: int | None = None, device: str = "cpu", progress: bool = True,
                          workers: int = 1, executor: str = "process", ray_address: str | None = None,
-                         min_true_positives: int = 50) -> dict:
+                         min_true_positives: int = 50, labels: str = "catalogue") -> dict:
     """Measure a detector's ellipse bias on calibration images and write the checkpoint with it.
 
     The constant part is the median error (fitted minus true, px) of the x, y, a and b of the
@@ -411,7 +430,10 @@ def calibrate_checkpoint(checkpoint: str | Path, dataset_dirs: str | Path | Sequ
     Small systematic errors matter: a quarter of a pixel on every crater moves a pose by about
     28 m at 100 km range (0.25 px / 887 px focal length x 100 km), and no orbit fit averages it
     away. Use images the detector was not trained on (the validation split, or separate
-    calibration datasets), lit as the images to be navigated.
+    calibration datasets), lit and seen as the images to be navigated. By default only the
+    labels of catalogue craters count (``in_catalogue``), the craters navigation matches: a
+    detector's bias on them can differ from its bias on the smaller background craters (the
+    moon-world detector's centre bias on a rendered orbit was about twice as large on them).
 
     Parameters
     ----------
@@ -434,16 +456,21 @@ def calibrate_checkpoint(checkpoint: str | Path, dataset_dirs: str | Path | Sequ
     min_true_positives : int
         fewer true positives than this is an error (a median of a handful of
         craters is no calibration).
+    labels : str
+        ``catalogue`` (true positives of catalogue craters' labels only) or ``all``.
 
     Returns
     -------
     dict
         the ``ellipse_bias`` stored: ``x_px, y_px, a_px, b_px``, ``true_positives``,
-        ``images``, ``dataset`` (the folders, comma-separated), ``split``, ``threshold`` and,
+        ``images``, ``dataset`` (the folders, comma-separated), ``split``, ``labels``, ``threshold`` and,
         when the images have a Sun, ``by_solar_angle`` (``edges_deg``, ``along_sun_px``,
-        ``across_sun_px``, ``a_px``, ``b_px``, ``true_positives``, one value per bin).
+        ``across_sun_px``, ``a_px``, ``b_px``, ``true_positives``, one value per bin) and, when
+        a size bin has enough craters, ``by_size`` (:func:`_size_table`).
     """
     folders = [Path(dataset_dirs)] if isinstance(dataset_dirs, (str, Path)) else [Path(d) for d in dataset_dirs]
+    if labels not in ("catalogue", "all"):
+        raise InputError(f"--labels, {labels!r}: must be catalogue or all")
     ckpt = load_checkpoint(checkpoint)
     threshold = float(ckpt["threshold"])
     check_calibration_datasets(folders, split)
@@ -455,20 +482,25 @@ def calibrate_checkpoint(checkpoint: str | Path, dataset_dirs: str | Path | Sequ
     for folder in folders:
         report = evaluate_checkpoint(checkpoint, folder, split=split, threshold=threshold, limit=limit,
                                      device=device, progress=progress, workers=workers, executor=executor,
-                                     ray_address=ray_address, samples=rows)
+                                     ray_address=ray_address, samples=rows,
+                                     samples_catalogue_only=labels == "catalogue")
         images += report["images"]
     names = ", ".join(str(f) for f in folders)
-    samples = np.array(rows, dtype=float).reshape(-1, 7)
+    samples = np.array(rows, dtype=float).reshape(-1, 8)
     if samples.shape[0] < min_true_positives:
-        raise InputError(f"{names}: split '{split}' gives {samples.shape[0]} true positives at threshold "
+        raise InputError(f"{names}: split '{split}' gives {samples.shape[0]} true positives"
+                         f"{' of catalogue craters' if labels == 'catalogue' else ''} at threshold "
                          f"{threshold:.2f}; a calibration needs at least {min_true_positives}")
     constant = np.median(samples[:, :4], axis=0)
     bias: dict[str, Any] = {**{k: float(v) for k, v in zip(ELLIPSE_BIAS_FIELDS, constant)},
                             "true_positives": int(samples.shape[0]), "images": images, "dataset": names,
-                            "split": split, "threshold": threshold}
+                            "split": split, "labels": labels, "threshold": threshold}
     table = _solar_angle_table(samples, constant)
     if table is not None:
         bias["by_solar_angle"] = table
+    by_size = _size_table(samples, bias)
+    if by_size is not None:
+        bias["by_size"] = by_size
     calibrated = {**uncalibrated, "ellipse_bias": bias}
     validate_checkpoint(calibrated, f"{out} (not written)")  # a median beyond MAX_ELLIPSE_BIAS_PX is no calibration
     save_checkpoint(out, calibrated)
@@ -508,8 +540,42 @@ def check_calibration_datasets(folders: Sequence[Path], split: str) -> None:
 MIN_BIN_TRUE_POSITIVES = 200
 
 
+def _size_table(rows: np.ndarray, bias: dict) -> dict | None:
+    """The size-dependent part of a calibration: the median of what the constant and solar-angle parts
+    leave of each true positive's error, by its fitted semi-major axis (``CALIBRATION_SIZE_EDGES_PX``;
+    None when no bin has ``MIN_SIZE_BIN_TRUE_POSITIVES``). Binned by the fit, not the truth: at
+    detection time only the fit is known. The centre error is kept twice: along and across the
+    Sun's direction in the image (of the craters whose image has a Sun: a shadow's pull grows with
+    the crater and turns with the Sun), and in the image frame (all craters, for images without a Sun)."""
+    solar_part = {"ellipse_bias": bias}
+    left = np.empty((rows.shape[0], 4))
+    for k, row in enumerate(rows):
+        sun = tuple(row[4:7]) if np.isfinite(row[4:7]).all() else None
+        left[k] = row[:4] - ellipse_offsets(solar_part, sun)
+    a = rows[:, 7]
+    lit = np.isfinite(rows[:, 4:7]).all(axis=1)
+    ux, uy = np.where(lit, rows[:, 4], 0.0), np.where(lit, rows[:, 5], 0.0)
+    along, across = left[:, 0] * ux + left[:, 1] * uy, -left[:, 0] * uy + left[:, 1] * ux
+    edges = CALIBRATION_SIZE_EDGES_PX
+    table: dict[str, list] = {"edges_px": [float(e) for e in edges], "x_px": [], "y_px": [], "along_sun_px": [],
+                              "across_sun_px": [], "a_px": [], "b_px": [], "true_positives": []}
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        m = (a >= lo) & (a < hi)
+        enough = int(m.sum()) >= MIN_SIZE_BIN_TRUE_POSITIVES
+        lit_enough = int((m & lit).sum()) >= MIN_SIZE_BIN_TRUE_POSITIVES
+        for name, values, ok, where in (("x_px", left[:, 0], enough, m), ("y_px", left[:, 1], enough, m),
+                                        ("along_sun_px", along, lit_enough, m & lit),
+                                        ("across_sun_px", across, lit_enough, m & lit),
+                                        ("a_px", left[:, 2], enough, m), ("b_px", left[:, 3], enough, m)):
+            table[name].append(float(np.median(values[where])) if ok else 0.0)
+        table["true_positives"].append(int(m.sum()))
+    if max(table["true_positives"]) < MIN_SIZE_BIN_TRUE_POSITIVES:
+        return None
+    return table
+
+
 def _solar_angle_table(rows: np.ndarray, constant: np.ndarray) -> dict | None:
-    """The Sun-dependent part of a calibration from ``[dx, dy, da, db, ux, uy, solar]`` rows (or None)."""
+    """The Sun-dependent part of a calibration from ``[dx, dy, da, db, ux, uy, solar, a]`` rows (or None)."""
     known = np.isfinite(rows[:, 4:7]).all(axis=1)
     if not known.any():
         return None

@@ -58,8 +58,14 @@ class Prediction:
 
 
 @torch.no_grad()
-def predict(model: MaskRCNN, images: list[np.ndarray], device: torch.device | str = "cpu") -> list[Prediction]:
+def predict(model: MaskRCNN, images: list[np.ndarray], device: torch.device | str = "cpu",
+            min_score: float | None = None) -> list[Prediction]:
     """Run the detector on float (H, W) images in [0, 1]; one :class:`Prediction` per image.
+
+    With ``min_score``, boxes scoring below it are dropped before NMS, the per-image cap and the
+    mask head, instead of after: the result is ``predict(...)[i].above(min_score)`` (NMS only lets
+    a box suppress lower-scoring ones, and each mask depends on its own box alone), without the
+    mask head's work on the hundreds of low-score boxes (most of its time on a crowded image).
 
     Parameters
     ----------
@@ -69,6 +75,8 @@ def predict(model: MaskRCNN, images: list[np.ndarray], device: torch.device | st
         Grey images, float32 in [0, 1]; sizes may differ.
     device : torch.device or str, default "cpu"
         Where the network runs.
+    min_score : float, optional
+        Keep only detections scoring at least this (None: the model's own ``box_score_thresh``).
 
     Returns
     -------
@@ -76,6 +84,16 @@ def predict(model: MaskRCNN, images: list[np.ndarray], device: torch.device | st
         One per image, detections by descending score (boxes in image pixels).
     """
     model.eval()
+    stock = model.roi_heads.score_thresh
+    if min_score is not None:
+        model.roi_heads.score_thresh = max(float(stock), float(min_score))
+    try:
+        return _predict(model, images, device)
+    finally:
+        model.roi_heads.score_thresh = stock
+
+
+def _predict(model: MaskRCNN, images: list[np.ndarray], device: torch.device | str) -> list[Prediction]:
     out = []
     for image in images:
         height, width = image.shape

@@ -415,6 +415,50 @@ def build_model(config: ModelConfig, image_size_px: int = 1024, load_imagenet: b
     return model
 
 
+@torch.no_grad()
+def fold_batchnorm(model: nn.Module) -> int:
+    """Fold each batch norm that follows a convolution into that convolution, for inference.
+
+    MobileNetV2 has a batch norm after every convolution; frozen (or in eval mode) it is a fixed
+    per-channel scale and shift, which the convolution's weights and bias can carry. The norm
+    becomes an identity, and the backbone runs in about half the time on a CPU (every norm is a
+    pass over a full-resolution feature map), with outputs equal to float rounding. The model's
+    ``state_dict`` changes keys: fold only a network that is not saved or trained afterwards.
+
+    Parameters
+    ----------
+    model : torch.nn.Module
+        The network, changed in place; must be in eval mode.
+
+    Returns
+    -------
+    folded : int
+        How many norms were folded.
+    """
+    if model.training:
+        raise ValueError("fold_batchnorm needs a model in eval mode (a training batch norm is not a fixed map)")
+    folded = 0
+    for module in model.modules():
+        if not isinstance(module, nn.Sequential):
+            continue
+        names = list(module._modules)
+        for first, second in zip(names, names[1:]):
+            conv, norm = module._modules[first], module._modules[second]
+            if not (isinstance(conv, nn.Conv2d) and isinstance(norm, (misc_ops.FrozenBatchNorm2d, nn.BatchNorm2d))):
+                continue
+            if isinstance(norm, nn.BatchNorm2d) and (norm.running_var is None or not norm.affine):
+                continue
+            scale = norm.weight * torch.rsqrt(norm.running_var + norm.eps)
+            shift = norm.bias - norm.running_mean * scale
+            if conv.bias is not None:
+                shift = shift + conv.bias * scale
+            conv.weight.copy_(conv.weight * scale.reshape(-1, 1, 1, 1))
+            conv.bias = nn.Parameter(shift.to(conv.weight.dtype), requires_grad=False)
+            module._modules[second] = nn.Identity()
+            folded += 1
+    return folded
+
+
 def set_image_size(model: MaskRCNN, height_px: int, width_px: int) -> None:
     """Record the nominal image size on the transform (informative: :class:`KeepSizeTransform`
     never resizes, whatever the size).

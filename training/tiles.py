@@ -278,7 +278,7 @@ def detect_in_tiles(model: torch.nn.Module, image: np.ndarray, threshold: float,
     found, confidences = [], []
     for x0, y0, cx_lo, cx_hi, cy_lo, cy_hi in grid.cores():
         piece = to_unit_float(work[y0:y0 + grid.tile_h, x0:x0 + grid.tile_w])
-        prediction = predict(model, [piece], device=device)[0].above(threshold)
+        prediction = predict(model, [piece], device=device, min_score=threshold)[0]
         ellipses, scores = prediction_to_ellipses(prediction, bias)
         if not ellipses.size:
             continue

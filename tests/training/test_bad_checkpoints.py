@@ -160,6 +160,18 @@ BAD = [
     ("sun-edges-unordered", sun_table(edges_deg=[0.0, 45.0, 30.0, 60.0, 75.0, 90.0, 180.0]),
      "field 'ellipse_bias.by_solar_angle.edges_deg', value a list of 7: the bin edges must increase"),
     ("sun-table-not-a-mapping", bias(by_solar_angle=[1.0]), "field 'ellipse_bias.by_solar_angle', value a list of 1"),
+    ("size-table-short-column", bias(by_size={"edges_px": [4.0, 6.0, 9.0], "x_px": [0.0], "y_px": [0.0, 0.0],
+                                              "along_sun_px": [0.0, 0.0], "across_sun_px": [0.0, 0.0],
+                                              "a_px": [0.0, 0.0], "b_px": [0.0, 0.0], "true_positives": [50, 50]}),
+     "field 'ellipse_bias.by_size.x_px', value a list of 1: expected one value per size bin (2)"),
+    ("size-table-edges-fall", bias(by_size={"edges_px": [6.0, 4.0], "x_px": [0.0], "y_px": [0.0], "a_px": [0.0],
+                                            "along_sun_px": [0.0], "across_sun_px": [0.0],
+                                            "b_px": [0.0], "true_positives": [50]}),
+     "field 'ellipse_bias.by_size.edges_px', value a list of 2: the bin edges must increase"),
+    ("size-table-nan", bias(by_size={"edges_px": [4.0, 6.0], "x_px": [0.0], "y_px": [0.0], "a_px": [float("nan")],
+                                     "along_sun_px": [0.0], "across_sun_px": [0.0],
+                                     "b_px": [0.0], "true_positives": [50]}),
+     "field 'ellipse_bias.by_size.a_px[0]', value nan: must be finite"),
 ]
 
 

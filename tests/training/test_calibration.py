@@ -102,6 +102,66 @@ def test_the_solar_angle_table_recovers_a_bias_along_the_sun_and_detect_subtract
     assert _solar_angle_table(np.column_stack([rows[:, :4], np.full((n, 3), np.nan)]), constant) is None
 
 
+def test_the_size_table_recovers_an_error_that_grows_with_the_crater_and_detect_subtracts_it_by_size():
+    from training.checkpoint import image_offsets
+    from training.evaluation import CALIBRATION_SIZE_EDGES_PX, MIN_SIZE_BIN_TRUE_POSITIVES, _size_table
+
+    rng = np.random.default_rng(7)
+    n = 6 * MIN_SIZE_BIN_TRUE_POSITIVES
+    a_fit = rng.choice([7.0, 25.0], n)
+    constant = np.array([0.1, 0.2, -0.5, 0.3])
+    shrink = np.where(a_fit > 20, -3.0, 0.0)  # large craters' masks fall 3 px short of the rim
+    noise = rng.normal(0.0, 0.05, (n, 4))
+    rows = np.column_stack([constant[0] + noise[:, 0], constant[1] + noise[:, 1], constant[2] + shrink + noise[:, 2],
+                            constant[3] + noise[:, 3], np.full((n, 3), np.nan), a_fit])
+    bias = dict(zip(("x_px", "y_px", "a_px", "b_px"), np.median(rows[:, :4], axis=0)))
+    table = _size_table(rows, bias)
+    k7, k25 = (int(np.searchsorted(CALIBRATION_SIZE_EDGES_PX, v, side="right")) - 1 for v in (7.0, 25.0))
+    assert table["true_positives"][k7] + table["true_positives"][k25] == n
+    # What the constant leaves: the constant is the median over both sizes, so each bin holds the rest.
+    assert bias["a_px"] + table["a_px"][k7] == pytest.approx(-0.5, abs=0.03)
+    assert bias["a_px"] + table["a_px"][k25] == pytest.approx(-3.5, abs=0.03)
+    assert table["x_px"][k25] == pytest.approx(0.0, abs=0.03) and table["a_px"][0] == 0.0  # an empty bin: nothing
+    assert table["along_sun_px"] == [0.0] * len(table["x_px"])  # no image had a Sun
+    offsets = image_offsets({"ellipse_bias": {**bias, "by_size": table}})
+    assert offsets.shape == (len(CALIBRATION_SIZE_EDGES_PX) + 1, 5)
+    ellipses = np.array([[100.0, 100.0, 7.0, 5.0, 0.0], [200.0, 200.0, 25.0, 20.0, 0.0], [9.0, 9.0, 2.0, 2.0, 0.0]])
+    out = apply_ellipse_bias(ellipses, offsets)
+    assert out[0, 2] == pytest.approx(7.5, abs=0.03)  # -0.5 px short: 0.5 added
+    assert out[1, 2] == pytest.approx(28.5, abs=0.03)  # -3.5 px short: 3.5 added
+    np.testing.assert_allclose(out[2, :4], ellipses[2, :4] - [bias[k] for k in ("x_px", "y_px", "a_px", "b_px")])
+    # Without a size table the offsets are the constant, as before.
+    np.testing.assert_allclose(image_offsets({"ellipse_bias": bias}), [bias[k] for k in ("x_px", "y_px", "a_px", "b_px")])
+    assert _size_table(rows[:10], bias) is None  # too few for any bin
+
+
+def test_a_size_row_turns_its_centre_error_with_the_sun():
+    """A large crater's mask is pulled along the Sun: the size table keeps that along/across the Sun and
+    turns it into each image's frame; an image without a Sun gets the image-frame median instead."""
+    from training.checkpoint import image_offsets
+    from training.evaluation import CALIBRATION_SIZE_EDGES_PX, MIN_SIZE_BIN_TRUE_POSITIVES, _size_table
+
+    rng = np.random.default_rng(11)
+    n = 4 * MIN_SIZE_BIN_TRUE_POSITIVES
+    azimuth = rng.uniform(0.0, 2 * np.pi, n)
+    ux, uy = np.cos(azimuth), np.sin(azimuth)
+    pull = 1.5  # px along the Sun, craters of 25 px only
+    rows = np.column_stack([pull * ux, pull * uy, np.zeros(n), np.zeros(n), ux, uy, np.full(n, 50.0),
+                            np.full(n, 25.0)])
+    rows[:, :4] += rng.normal(0.0, 0.05, (n, 4))
+    table = _size_table(rows, {"x_px": 0.0, "y_px": 0.0, "a_px": 0.0, "b_px": 0.0})
+    k = int(np.searchsorted(CALIBRATION_SIZE_EDGES_PX, 25.0, side="right")) - 1
+    assert table["along_sun_px"][k] == pytest.approx(pull, abs=0.03)
+    assert table["across_sun_px"][k] == pytest.approx(0.0, abs=0.03)
+    assert abs(table["x_px"][k]) < 0.3 and abs(table["y_px"][k]) < 0.3  # all azimuths: no fixed image direction
+    checkpoint = {"ellipse_bias": {"x_px": 0.0, "y_px": 0.0, "a_px": 0.0, "b_px": 0.0, "by_size": table}}
+    crater = np.array([[300.0, 300.0, 25.0, 24.0, 0.0]])
+    sun_down = apply_ellipse_bias(crater, image_offsets(checkpoint, (0.0, 1.0, 50.0)))  # Sun towards +y
+    np.testing.assert_allclose(sun_down[0, :2], [300.0, 300.0 - pull], atol=0.05)
+    dark = apply_ellipse_bias(crater, image_offsets(checkpoint, None))
+    np.testing.assert_allclose(dark[0, :2], [300.0 - table["x_px"][k], 300.0 - table["y_px"][k]], atol=1e-9)
+
+
 def test_sun_in_images_points_at_the_sun_in_the_image():
     import types
 
@@ -120,3 +180,29 @@ def test_sun_in_images_points_at_the_sun_in_the_image():
     np.testing.assert_allclose(sun[4], (1.0, 0.0, 30.0), atol=1e-12)
     np.testing.assert_allclose(sun[9], (0.0, -1.0, 80.0), atol=1e-12)
     assert np.isnan(sun[11][0]) and np.isnan(sun[11][1])  # the Sun straight along the boresight
+
+
+def test_the_calibration_samples_of_catalogue_craters_leave_out_the_background_labels():
+    """Navigation matches catalogue craters only, so ``train calibrate`` measures their bias by default."""
+    from training.evaluation import _true_positive_errors
+
+    gt = np.array([[10.0, 10.0, 5.0, 4.0, 0.0], [50.0, 50.0, 8.0, 6.0, 0.0], [90.0, 20.0, 6.0, 6.0, 0.0]])
+    fits = gt[[2, 0, 1]] + np.array([[0.5, 0, 0, 0, 0], [1.0, 0, 0, 0, 0], [2.0, 0, 0, 0, 0]])
+    record = {"image_id": 1, "scores": np.array([0.9, 0.8, 0.3]), "matched": np.array([2, 0, 1]), "gt": gt,
+              "fits": fits, "in_catalogue": np.array([False, True, True])}
+    every = _true_positive_errors([record], 0.5, {}, {})[1]
+    catalogue = _true_positive_errors([record], 0.5, {}, {}, catalogue_only=True)[1]
+    assert [row[0] for row in every] == [0.5, 1.0]  # the third detection is below the threshold
+    assert [row[0] for row in catalogue] == [0.5]  # label 0 is a background crater
+    unflagged = {k: v for k, v in record.items() if k != "in_catalogue"}  # older records: every label counts
+    assert [row[0] for row in _true_positive_errors([unflagged], 0.5, {}, {}, catalogue_only=True)[1]] == [0.5, 1.0]
+
+
+def test_calibrate_says_which_labels_it_measured_and_refuses_others(smoke_run, smoke_dataset, tmp_path):
+    bias = calibrate_checkpoint(smoke_run / "best.pt", smoke_dataset, tmp_path / "c.pt", split="all",
+                                progress=False, min_true_positives=1)
+    assert bias["labels"] == "catalogue" and load_checkpoint(tmp_path / "c.pt")["ellipse_bias"]["labels"] == "catalogue"
+    with pytest.raises(InputError, match="--labels, 'some': must be catalogue or all"):
+        calibrate_checkpoint(smoke_run / "best.pt", smoke_dataset, tmp_path / "d.pt", split="all", progress=False,
+                             labels="some")
+    assert not (tmp_path / "d.pt").exists()

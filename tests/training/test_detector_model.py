@@ -75,6 +75,20 @@ def test_more_than_100_detections_come_back(random_prediction):
     assert np.all(np.diff(prediction.scores) <= 0)  # sorted by descending score
 
 
+def test_predict_with_min_score_gives_the_detections_above_it_without_masking_the_rest(random_prediction):
+    # The mask head runs only on boxes kept; the result is the full prediction cut at that score.
+    prediction, model = random_prediction
+    cut = float(np.median(prediction.scores))
+    image = np.random.default_rng(0).random((1024, 1024), dtype=np.float32)
+    fast = predict(model, [image], min_score=cut)[0]
+    full = prediction.above(cut)
+    assert 0 < len(fast) < len(prediction)
+    np.testing.assert_array_equal(fast.scores, full.scores)
+    np.testing.assert_array_equal(fast.boxes, full.boxes)
+    np.testing.assert_allclose(fast.mask_probs, full.mask_probs, atol=1e-6)
+    assert model.roi_heads.score_thresh == 0.0  # the model's own threshold is back
+
+
 def _rpn_inputs(model, size=256, seed=0):
     torch.manual_seed(seed)
     images, _ = model.transform([torch.rand(3, size, size)])
@@ -175,3 +189,33 @@ def test_size_balanced_heads_train_like_the_stock_ones_when_off():
     losses = model([image], [target])
     assert set(losses) == {"loss_classifier", "loss_box_reg", "loss_mask", "loss_objectness", "loss_rpn_box_reg"}
     assert all(torch.isfinite(v) for v in losses.values())
+
+
+@pytest.mark.parametrize("pretrained", [True, False])  # frozen batch norms (ImageNet start) and plain ones
+def test_folding_the_batch_norms_keeps_the_backbone_features(pretrained):
+    from training.model import fold_batchnorm
+
+    torch.manual_seed(0)
+    backbone = build_backbone(ModelConfig(pretrained=pretrained), load_imagenet=False).eval()
+    norms = [m for m in backbone.modules() if isinstance(m, (torch.nn.BatchNorm2d,)) or type(m).__name__ == "FrozenBatchNorm2d"]
+    for norm in norms:  # statistics far from the identity, so that a wrong fold shows
+        norm.weight.data.uniform_(0.5, 2.0)
+        norm.bias.data.uniform_(-0.5, 0.5)
+        norm.running_mean.uniform_(-0.5, 0.5)
+        norm.running_var.uniform_(0.2, 3.0)
+    image = torch.rand(1, 3, 128, 128)
+    with torch.no_grad():
+        before = backbone(image)
+        assert fold_batchnorm(backbone) == len(norms) > 30
+        after = backbone(image)
+    assert not [m for m in backbone.modules() if m in norms]
+    for name in before:
+        scale = before[name].abs().max().item()
+        assert torch.allclose(after[name], before[name], atol=1e-4 * scale), name
+
+
+def test_folding_refuses_a_training_model():
+    from training.model import fold_batchnorm
+
+    with pytest.raises(ValueError, match="eval mode"):
+        fold_batchnorm(build_backbone(ModelConfig(pretrained=False), load_imagenet=False).train())

@@ -83,8 +83,9 @@ def test_the_true_positive_errors_and_the_ellipse_quality():
     rec = _record(3, [0.9, 0.9, 0.2], [0, 1, -1], gt, fits=fits)
     ckpt = {"ellipse_bias": {"x_px": 1.0, "y_px": 0.0, "a_px": 0.0, "b_px": 0.0}}
     errors, raw = evaluation._true_positive_errors([rec], 0.5, ckpt, {3: (0.0, 1.0, 40.0)})
-    # The uncorrected errors with the image's Sun, then the calibrated ones (x less 1 px).
-    np.testing.assert_allclose(raw, [[3.0, 4.0, 1.0, -0.5, 0.0, 1.0, 40.0], [1.0, 0.0, 0.5, 0.0, 0.0, 1.0, 40.0]])
+    # The uncorrected errors with the image's Sun and the fit's semi-major axis, then the calibrated ones (x less 1 px).
+    np.testing.assert_allclose(raw, [[3.0, 4.0, 1.0, -0.5, 0.0, 1.0, 40.0, 21.0],
+                                     [1.0, 0.0, 0.5, 0.0, 0.0, 1.0, 40.0, 8.5]])
     first, second = errors
     assert first[:3] == pytest.approx([math.hypot(2.0, 4.0), 1.0, -0.5]) and first[3] == pytest.approx(0.1)
     assert first[4:] == [20.0, 2.0, 4.0]

@@ -62,7 +62,7 @@ def test_every_crater_is_found_once_across_tiles_and_mapped_back_through_the_sca
     image = np.zeros((3000, 4000), dtype=np.uint8)
     seen_tiles = []
 
-    def fake_predict(model, pieces, device="cpu"):
+    def fake_predict(model, pieces, device="cpu", min_score=None):
         piece = pieces[0]
         seen_tiles.append(piece.shape)
         return [_Seen(craters, None)]
