@@ -1,5 +1,5 @@
 # stella evaluate: the paper's evaluation settings (STELLA paper, section 5).
-#   stella evaluate --orbit-days 2 --checkpoint checkpoints/cda_cpu.pt --out runs/eval --config configs/evaluate.yaml
+#   stella evaluate --orbit-days 2 --checkpoint checkpoints/cda_cpu_moon.pt --out runs/eval --config configs/evaluate.yaml
 simulated:                 # --checkpoint simulated: the geometry-only setting
   noise_px: 1.0
   outlier_fraction: 0.2
@@ -13,7 +13,7 @@ min_inliers: [3, 4, 5, 6, 7, 8, 9, 10]
 od_method: core-6          # the paper feeds STELLA-core-6 fixes to STELLA-OD
 detector_threshold: null   # null: the checkpoint's best-F1 threshold
 worst_images: 4
-world: legacy              # --orbit-days renders: legacy or moon (docs/world.md; --set world=moon)
+world: moon                # --orbit-days renders: moon or legacy (docs/world.md; --set world=legacy with cda_cpu.pt)
 prior: fixed               # or sequential: priors predicted by STELLA-OD from the earlier fixes (--prior)
 sequential:                # docs/methods.md, section 8 (the sequential prior)
   k_sigma: 3.0             # box half-width in OD sigmas ...

@@ -89,7 +89,7 @@ def od_command(
 
 @app.command("detect")
 def detect_command(
-    checkpoint: Path = checkpoint_option("e.g. checkpoints/cda_cpu.pt"),
+    checkpoint: Path = checkpoint_option("e.g. checkpoints/cda_cpu_moon.pt"),
     dataset: Optional[Path] = dataset_option("its images/", required=False),
     images: Optional[Path] = typer.Option(None, "--images", help="Any folder of JPEG, 8/16-bit PNG or TIFF images, "
                                           "grey or colour, of any size (id = numeric file name, else sorted position); "
@@ -150,7 +150,7 @@ def detect_command(
 
 @app.command("evaluate")
 def evaluate_command(
-    checkpoint: Optional[str] = checkpoint_option("e.g. checkpoints/cda_cpu.pt, or 'simulated' (the paper's "
+    checkpoint: Optional[str] = checkpoint_option("e.g. checkpoints/cda_cpu_moon.pt, or 'simulated' (the paper's "
                                                   "geometry-only setting: no images, noisy ground truth)",
                                                   required=False),
     out: Path = out_option("folder", "the run: every stage's output, report.md, report.html"),

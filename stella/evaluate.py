@@ -106,8 +106,9 @@ class EvaluateConfig:
     sequential: SequentialSettings = field(default_factory=SequentialSettings)
     #: World of the ``--orbit-days`` renders and labels (docs/world.md): ``legacy`` or ``moon`` (every
     #: crater size and state of decay; the labels of craters the catalogue does not hold are kept for
-    #: the detector's metrics, navigation uses the catalogue's).
-    world: Literal["legacy", "moon"] = "legacy"
+    #: the detector's metrics, navigation uses the catalogue's). ``moon`` since issue 22; ``legacy`` is the
+    #: world of the first releases (fresh bowls of D >= 2 km only) and of ``checkpoints/cda_cpu.pt``.
+    world: Literal["legacy", "moon"] = "moon"
 
     def validate(self) -> None:
         """Refuse a config without ``min_inliers`` or with an ``od_method`` that is none of its rows.

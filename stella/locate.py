@@ -31,7 +31,10 @@ from stella.io.schema import check_known_ids
 from stella.pose import PoseConfig, estimate_pose
 from stella.types import CraterSet, PoseEstimate, PosePrior, failed_estimate
 
-STATUSES = ("ok", "no-detections", "no-candidates", "cid-failed", "pnc-failed")
+STATUSES = ("ok", "no-detections", "no-candidates", "cid-failed", "pnc-failed", "noisy-fit")
+
+#: Least posed images of a run before the noisy-fit safeguard (:func:`reject_noisy_fits`) judges any.
+NOISY_FIT_MIN_IMAGES = 10
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,6 +57,9 @@ class LocateConfig:
     projection_margin_px: float = bounded(6.0, gt=0, lt=1e6)
     #: A pose from projection matches is kept with at least this many inliers (else CID runs).
     projection_min_inliers: int = bounded(8, ge=3)
+    #: Run-level safeguard: a pose whose estimated detection noise ``sigma_px`` exceeds this many times
+    #: the median over the run's posed images is dropped as ``noisy-fit`` (:func:`reject_noisy_fits`); 0: off.
+    noisy_fit_ratio: float = bounded(3.0, ge=0, lt=1e6)
 
     def validate(self) -> None:
         """The declared bounds, also for configs built in code (the loader checks them on loading)."""
@@ -261,6 +267,61 @@ def true_match_probability(distances: np.ndarray, sigma_px: float, tolerance: fl
     return post
 
 
+def noisy_fit_limit(sigmas_px: Sequence[float], ratio: float,
+                    min_images: int = NOISY_FIT_MIN_IMAGES) -> float:
+    """The largest ``sigma_px`` a pose may have: ``ratio`` times the median over ``sigmas_px``.
+
+    Parameters
+    ----------
+    sigmas_px : sequence of float
+        The estimated detection noise of the posed images so far, px (non-finite values ignored).
+    ratio : float
+        ``LocateConfig.noisy_fit_ratio`` (0: no limit).
+    min_images : int
+        Least finite values for a limit.
+
+    Returns
+    -------
+    limit : float
+        px; infinite when ``ratio`` is 0 or fewer than ``min_images`` values are finite.
+    """
+    sig = np.asarray(list(sigmas_px), dtype=float)
+    sig = sig[np.isfinite(sig) & (sig > 0)]
+    if ratio <= 0 or sig.size < min_images:
+        return math.inf
+    return float(ratio * np.median(sig))
+
+
+def reject_noisy_fits(estimates: Sequence[PoseEstimate], ratio: float,
+                      min_images: int = NOISY_FIT_MIN_IMAGES) -> list[PoseEstimate]:
+    """Drop the poses whose residual noise is far above the run's (status ``noisy-fit``).
+
+    One detector on one camera has about the same ellipse noise in every image, and each pose
+    estimates it from its own residuals (``sigma_px``). PnC's Tukey threshold follows that
+    estimate, so a self-consistent wrong identification (every match a neighbour of the right
+    crater, the pose shifted to fit them) keeps all its matches as inliers and passes the inlier
+    safeguard; its residuals, though, are several times the detector's. On the rendered moon-world
+    week one such fix was 17.7 km off with sigma_px 5.7 against a run median of about 1.0.
+
+    Parameters
+    ----------
+    estimates : sequence of stella.types.PoseEstimate
+        One run's results.
+    ratio : float
+        ``LocateConfig.noisy_fit_ratio``: the limit is ``ratio`` x the median ``sigma_px`` of the
+        ``ok`` poses (0: off).
+    min_images : int
+        Least ``ok`` poses for the test to run at all.
+
+    Returns
+    -------
+    estimates : list of stella.types.PoseEstimate
+        The same, the rejected ones with status ``noisy-fit`` (and so without a pose in the files).
+    """
+    limit = noisy_fit_limit([e.sigma_px for e in estimates if e.ok], ratio, min_images)
+    return [dataclasses.replace(e, status="noisy-fit") if e.ok and e.sigma_px > limit else e for e in estimates]
+
+
 # ----------------------------------------------------------------------------- files
 def estimates_table(image_ids: Sequence[int], estimates: Sequence[PoseEstimate],
                     min_inliers: Iterable[int] = ()) -> pa.Table:
@@ -412,6 +473,7 @@ def locate_files(detections_path: str | Path, priors_path: str | Path, catalogue
     results = run_items(items, _locate_item, init=_init_worker, init_args=(str(catalogue_path), camera, config),
                         workers=workers, executor=executor, ray_address=ray_address, chunk_size=chunk_size,
                         chunk_dir=parts, key=run_key, progress="locate" if progress else None, unit="img")
+    results = list(zip([i for i, _ in results], reject_noisy_fits([e for _, e in results], config.noisy_fit_ratio)))
     table = estimates_table([i for i, _ in results], [e for _, e in results], min_inliers)
     table = table.sort_by([("image_id", "ascending"), ("method", "ascending")])
     atomic_write_table(out_path, table)

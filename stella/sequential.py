@@ -45,7 +45,7 @@ from stella.geometry import Camera, matrix_to_quaternion
 from stella.io import atomic_write_json, atomic_write_table, build_manifest, read_json, read_table, sha256_file
 from stella.io.readers import read_camera, read_detections, read_priors
 from stella.io.runner import PartFormatError, decode_part, encode_part
-from stella.locate import LocateConfig, _matches_table, estimates_table, locate_image
+from stella.locate import LocateConfig, _matches_table, estimates_table, locate_image, noisy_fit_limit
 from stella.od.api import ODConfig, determine_orbit
 from stella.od.frames import spice_frames
 from stella.types import PoseEstimate, PosePrior
@@ -187,7 +187,30 @@ class Track:
     et_s: list[float] = dataclasses.field(default_factory=list)
     positions: list[np.ndarray] = dataclasses.field(default_factory=list)
     sigmas: list[float] = dataclasses.field(default_factory=list)
+    #: The fixes' estimated detection noise, px (the noisy-fit safeguard's reference).
+    sigmas_px: list[float] = dataclasses.field(default_factory=list)
     misses: int = 0
+
+    def screen(self, estimate: PoseEstimate, ratio: float) -> PoseEstimate:
+        """``estimate``, or the same with status ``noisy-fit`` when its ``sigma_px`` is above ``ratio`` times
+        the median of the earlier fixes' (:func:`stella.locate.noisy_fit_limit`; causal, where the run-level
+        safeguard of ``stella locate`` judges against the whole run).
+
+        Parameters
+        ----------
+        estimate : stella.types.PoseEstimate
+            This image's STELLA-core result (``sigma_px`` in px).
+        ratio : float
+            ``LocateConfig.noisy_fit_ratio`` (0: keep every pose).
+
+        Returns
+        -------
+        estimate : stella.types.PoseEstimate
+            ``estimate`` itself, or a copy with status ``noisy-fit``.
+        """
+        if estimate.ok and estimate.sigma_px > noisy_fit_limit(self.sigmas_px, ratio):
+            return dataclasses.replace(estimate, status="noisy-fit")
+        return estimate
 
     def add(self, et_s: float, estimate: PoseEstimate, threshold: int) -> None:
         """Record one image's result: a fix when the core posed it with at least ``threshold`` inliers,
@@ -207,6 +230,7 @@ class Track:
             self.positions.append(np.asarray(estimate.position_moon, float))
             sigma = estimate.sigma_pos_m
             self.sigmas.append(sigma if np.isfinite(sigma) else math.nan)
+            self.sigmas_px.append(float(estimate.sigma_px))
             self.misses = 0
         elif estimate.status != "no-detections":  # an image without detections says nothing of the prior
             self.misses += 1
@@ -296,7 +320,7 @@ def sequential_step(image_id: int, et_s: float, detections: np.ndarray, fixed: P
     """
     prediction = _prediction(track, et_s, frames, od_config, settings)
     prior, source = sequential_prior(fixed, prediction, track.misses, settings)
-    estimate = locate_image(detections, prior, index, camera, config)
+    estimate = track.screen(locate_image(detections, prior, index, camera, config), config.noisy_fit_ratio)
     track.add(et_s, estimate, threshold)
     has = prediction is not None and prediction.position_moon is not None
     return Step(int(image_id), prior, source,

@@ -35,8 +35,9 @@ class PoseEstimate:
     """Result of one image: a pose, or a status saying why there is none.
 
     ``status`` is ``ok`` or one of ``no-detections``, ``no-candidates``, ``cid-failed``,
-    ``pnc-failed``. ``matches`` holds (detection index, crater index into the sub-catalogue)
-    pairs used by the pose; ``residuals`` the final ellipse distance of each match.
+    ``pnc-failed``, ``noisy-fit`` (posed, but dropped by the run-level noise safeguard).
+    ``matches`` holds (detection index, crater index into the sub-catalogue) pairs used by the
+    pose; ``residuals`` the final ellipse distance of each match.
     ``covariance`` (6, 6): of the attitude error (rotation vector in the camera frame, rad, first
     three) and the camera centre (m, MOON_FIXED, last three); NaN without a pose.
     ``sigma_px``: the detection noise per ellipse parameter that the fit estimated (or was given).

@@ -1,5 +1,5 @@
-"""The shipped detectors (checkpoints/cda_cpu.pt, and cda_cpu_moon.pt for real images) load safely, and each
-model card describes the file it sits beside."""
+"""The shipped detectors (checkpoints/cda_cpu_moon.pt, the main job's, and cda_cpu.pt, the legacy world's) load
+safely, and each model card describes the file it sits beside."""
 
 from __future__ import annotations
 

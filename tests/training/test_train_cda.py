@@ -130,3 +130,8 @@ def test_the_moon_world_training_configs_load_with_their_augmentation_and_label_
                                                rpn_level_reserve=300, rpn_level_batch=32, roi_canonical_px=56,
                                                roi_large_px=40.0)
     assert stage2.data.large_crater_crop_p == 0.4 and stage1.data.large_crater_crop_p == 0.0
+    # Stage 3 trains stage 2's network on with everything else the same but the learning rate.
+    stage3 = load_train_config(configs / "train_cda_cpu_moon_stage3.yaml")
+    assert stage3.init_checkpoint == "runs/cda_moon2/best.pt" and stage3.optim.lr == 0.002
+    assert dataclasses.replace(stage3, init_checkpoint=stage2.init_checkpoint,
+                               optim=dataclasses.replace(stage3.optim, lr=stage2.optim.lr)) == stage2
