@@ -349,6 +349,33 @@ def adapted_train_config(base: TrainConfig, checkpoint: Path, config: AdaptConfi
         optim=dataclasses.replace(base.optim, lr=config.lr, warmup_iters=config.warmup_iters, milestones=()))
 
 
+def calibration_note(source: dict, checkpoint: str | Path, out: str | Path) -> str | None:
+    """The line telling the user that the adapted network lost the source's ellipse calibration.
+
+    ``train calibrate`` measures one network's ellipse errors; adaptation trains another, so the
+    source's calibration does not carry over (measured on the shipped moon detector: NAC F1 0.131
+    adapted and uncalibrated, 0.163 once recalibrated, 0.157 for the calibrated source).
+
+    Parameters
+    ----------
+    source : dict
+        The source checkpoint as :func:`training.checkpoint.load_checkpoint` reads it.
+    checkpoint : str or pathlib.Path
+        Its path, for the message.
+    out : str or pathlib.Path
+        The adapted checkpoint.
+
+    Returns
+    -------
+    note : str or None
+        None when the source held no calibration.
+    """
+    if not source.get("ellipse_bias"):
+        return None
+    return (f"note: {checkpoint} held an ellipse calibration and the adapted network has none; recalibrate it: "
+            f"train calibrate --checkpoint {out} --dataset RENDERS_OF_YOUR_GEOMETRY --split all --out {out}")
+
+
 def adapt_checkpoint(checkpoint: str | Path, images: str | Path, renders: str | Path, out: str | Path,
                      config: AdaptConfig, device: str = "cpu", progress: bool = True,
                      echo: Callable[[str], None] = print) -> dict:
@@ -376,7 +403,8 @@ def adapt_checkpoint(checkpoint: str | Path, images: str | Path, renders: str | 
     Returns
     -------
     summary : dict
-        ``pseudo_labels`` (count), ``threshold``, ``best`` (validation metrics on the renders), ``out``.
+        ``pseudo_labels`` (count), ``threshold``, ``best`` (validation metrics on the renders), ``out``,
+        ``work``, ``calibration_note`` (:func:`calibration_note`).
     """
     checkpoint, out = Path(checkpoint), Path(out)
     files = image_files(images)
@@ -392,11 +420,11 @@ def adapt_checkpoint(checkpoint: str | Path, images: str | Path, renders: str | 
         raise InputError(f"{checkpoint}: no detection of confidence >= {labels['threshold']:.2f} on the "
                          f"{len(files)} images of {images}: nothing to adapt to (lower pseudo_threshold)")
     data = write_adapt_dataset(render_set, labels, config, work / "data", progress)
-    train_config = adapted_train_config(checkpoint_config(load_checkpoint(checkpoint), checkpoint),
-                                        checkpoint, config)
+    source = load_checkpoint(checkpoint)
+    train_config = adapted_train_config(checkpoint_config(source, checkpoint), checkpoint, config)
     run = work / "run"
     resume = (run / "last.pt").is_file()
     result = train_cda(data.root, run, train_config, resume=resume, device=device, progress=progress)
     export_checkpoint(run / "best.pt", out)
     return {"pseudo_labels": count, "threshold": labels["threshold"], "best": result.best, "out": str(out),
-            "work": str(work)}
+            "work": str(work), "calibration_note": calibration_note(source, checkpoint, out)}

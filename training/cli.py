@@ -211,6 +211,8 @@ def adapt_command(
     line = (f"; best epoch on the validation renders: precision {best['precision']:.3f}, recall {best['recall']:.3f}, "
             f"F1 {best['f1']:.3f} at {best['threshold']:.2f}") if best else ""
     typer.echo(f"adapted on {summary['pseudo_labels']} pseudo-labels{line} -> {out}")
+    if summary.get("calibration_note"):
+        typer.echo(summary["calibration_note"])
 
 
 main = make_main(app)

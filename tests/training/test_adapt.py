@@ -85,6 +85,17 @@ def test_a_second_run_resumes_and_trains_nothing_again(adapted, run_cli):
     code, stdout, stderr = run_cli(app, argv)
     assert code == 0, stderr
     assert last.stat().st_mtime_ns == before and "adapted on" in stdout
+    assert "recalibrate" not in stdout  # the smoke checkpoint holds no calibration to lose
+
+
+def test_adapting_a_calibrated_checkpoint_says_to_recalibrate_the_result():
+    from training.adapt import calibration_note
+
+    note = calibration_note({"ellipse_bias": {"x_px": 0.45, "y_px": 0.50}}, "src.pt", "out/adapted.pt")
+    assert note.startswith("note: src.pt held an ellipse calibration")
+    assert "train calibrate --checkpoint out/adapted.pt" in note and note.endswith("--out out/adapted.pt")
+    assert calibration_note({"ellipse_bias": None}, "src.pt", "a.pt") is None
+    assert calibration_note({}, "src.pt", "a.pt") is None
 
 
 def test_pseudo_label_masks_cover_their_ellipses_and_the_default_threshold_is_above_the_checkpoints():
