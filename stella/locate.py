@@ -473,8 +473,10 @@ def locate_files(detections_path: str | Path, priors_path: str | Path, catalogue
     results = run_items(items, _locate_item, init=_init_worker, init_args=(str(catalogue_path), camera, config),
                         workers=workers, executor=executor, ray_address=ray_address, chunk_size=chunk_size,
                         chunk_dir=parts, key=run_key, progress="locate" if progress else None, unit="img")
-    results = list(zip([i for i, _ in results], reject_noisy_fits([e for _, e in results], config.noisy_fit_ratio)))
-    table = estimates_table([i for i, _ in results], [e for _, e in results], min_inliers)
+    ids = [i for i, _ in results]
+    estimates = reject_noisy_fits([e for _, e in results], config.noisy_fit_ratio)
+    results = list(zip(ids, estimates))
+    table = estimates_table(ids, estimates, min_inliers)
     table = table.sort_by([("image_id", "ascending"), ("method", "ascending")])
     atomic_write_table(out_path, table)
     matches = _matches_table(results)

@@ -155,7 +155,10 @@ def calibrate_command(
                                   f"along-Sun {t['along_sun_px'][k]:+.3f}, across {t['across_sun_px'][k]:+.3f} "
                                   f"(x {t['x_px'][k]:+.3f}, y {t['y_px'][k]:+.3f} without a Sun), ")):
         table = bias.get(name)
-        for k, (lo, hi) in enumerate(zip((table or {}).get(edges_key, [])[:-1], (table or {}).get(edges_key, [])[1:])):
+        if not table:
+            continue
+        edges = table[edges_key]
+        for k, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
             if table["true_positives"][k]:
                 typer.echo(line(table, k, lo, hi) + f"a {table['a_px'][k]:+.3f}, b {table['b_px'][k]:+.3f} px")
 

@@ -548,12 +548,16 @@ def _size_table(rows: np.ndarray, bias: dict) -> dict | None:
     Sun's direction in the image (of the craters whose image has a Sun: a shadow's pull grows with
     the crater and turns with the Sun), and in the image frame (all craters, for images without a Sun)."""
     solar_part = {"ellipse_bias": bias}
+    lit = np.isfinite(rows[:, 4:7]).all(axis=1)
+    # One image's craters share its Sun, so the offsets are worked out once per image, not per crater.
+    offsets: dict = {}
     left = np.empty((rows.shape[0], 4))
     for k, row in enumerate(rows):
-        sun = tuple(row[4:7]) if np.isfinite(row[4:7]).all() else None
-        left[k] = row[:4] - ellipse_offsets(solar_part, sun)
+        sun = tuple(row[4:7]) if lit[k] else None
+        if sun not in offsets:
+            offsets[sun] = ellipse_offsets(solar_part, sun)
+        left[k] = row[:4] - offsets[sun]
     a = rows[:, 7]
-    lit = np.isfinite(rows[:, 4:7]).all(axis=1)
     ux, uy = np.where(lit, rows[:, 4], 0.0), np.where(lit, rows[:, 5], 0.0)
     along, across = left[:, 0] * ux + left[:, 1] * uy, -left[:, 0] * uy + left[:, 1] * ux
     edges = CALIBRATION_SIZE_EDGES_PX
