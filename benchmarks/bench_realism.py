@@ -193,7 +193,7 @@ def sfd_slope(d_km: np.ndarray, lo: float, hi: float) -> tuple[float, np.ndarray
 COMPLETE_POSES = {"altitude_km": 40.0, "off_nadir_deg": (0.0,)}
 
 
-def label_counts(n: int, catalogue_path: Path, sfd_range: tuple[float, float], **pose_settings) -> dict:
+def label_counts(n: int, catalogues: dict[str, Path], sfd_range: tuple[float, float], **pose_settings) -> dict:
     """Ground-truth craters per image, legacy against moon, and the SFD slope of the moon labels.
 
     ``pose_settings`` are :class:`datagen.random_poses.RandomPoseConfig` fields over the CRESENT+-like
@@ -204,10 +204,11 @@ def label_counts(n: int, catalogue_path: Path, sfd_range: tuple[float, float], *
     from datagen.random_poses import RandomPoseConfig, sample_random_poses
     from stella.io.readers import poses_from_table
 
-    table = load_catalogue(catalogue_path)
+    table = load_catalogue(catalogues["legacy"])
     craters = crater_set(table)
-    legacy = load_terrain(str(catalogue_path))
-    moon = load_terrain(str(catalogue_path), world="moon")
+    moon_craters = crater_set(load_catalogue(catalogues["moon"]))  # the same craters, rim heights on the moon terrain
+    legacy = load_terrain(str(catalogues["legacy"]))
+    moon = load_terrain(str(catalogues["moon"]), world="moon")
     pose_config = RandomPoseConfig(region_deg=(-10, 10, -10, 10), **pose_settings)
     poses = poses_from_table(sample_random_poses(pose_config, n, np.random.default_rng(20)), source="poses")
     camera = Camera.from_fov(1024, 1024, 60.0)
@@ -218,7 +219,7 @@ def label_counts(n: int, catalogue_path: Path, sfd_range: tuple[float, float], *
     for i in range(len(poses)):
         r, R = poses.position_moon[i], poses.R_moon_from_cam[i]
         old = image_ground_truth(craters, r, R, camera, config, legacy)
-        new = image_ground_truth(craters, r, R, camera, config, legacy, world=moon)
+        new = image_ground_truth(moon_craters, r, R, camera, config, moon, world=moon)
         counts["legacy"].append(len(old.crater_id))
         counts["moon"].append(len(new.crater_id))
         counts["moon_in_catalogue"].append(int(new.in_catalogue.sum()))
@@ -282,6 +283,8 @@ def main() -> None:
     parser.add_argument("--sfd-range", type=float, nargs=2, default=[1.0, 4.0])
     parser.add_argument("--real-dir", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "real")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--seed", type=int, default=2026,
+                        help="draw of the poses and WAC crops (another value: a held-out draw)")
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "realism.json")
     parser.add_argument("--gallery-only", action="store_true")
     parser.add_argument("--labels-only", action="store_true", help="only part 3 (labels and SFD slopes)")
@@ -299,16 +302,18 @@ def main() -> None:
             parser.error(f"--moon-set {item!r}: expected FIELD=VALUE with FIELD a render setting")
         moon_overrides[field] = yaml.safe_load(value)
     started = time.perf_counter()
-    catalogue = synthetic_catalogue_path(SyntheticWorldConfig(seed=0, min_diameter_km=2.0, region_deg=REGION_DEG))
-    setups = {"legacy": (load_terrain(str(catalogue)), legacy_render_config(**SENSOR)),
-              "moon": (load_terrain(str(catalogue), world="moon"), moon_render_config(**{**SENSOR, **moon_overrides}))}
+    world = SyntheticWorldConfig(seed=0, min_diameter_km=2.0, region_deg=REGION_DEG)
+    catalogue = {name: synthetic_catalogue_path(world, world=name) for name in ("legacy", "moon")}
+    setups = {"legacy": (load_terrain(str(catalogue["legacy"])), legacy_render_config(**SENSOR)),
+              "moon": (load_terrain(str(catalogue["moon"]), world="moon"),
+                       moon_render_config(**{**SENSOR, **moon_overrides}))}
     if args.gallery_only:
         for path in write_gallery(setups, args.wac_wheel or args.real_dir, args.gallery_dir):
             print(f"wrote {path}")
         return
-    result: dict = {"benchmark": "realism", "threads": args.threads, "cpu_count": os.cpu_count(),
+    result: dict = {"benchmark": "realism", "threads": args.threads, "cpu_count": os.cpu_count(), "seed": args.seed,
                     "moon_overrides": moon_overrides}
-    rng = np.random.default_rng(2026)
+    rng = np.random.default_rng(args.seed)
 
     if args.labels_only:
         args.n, args.orbit_n = 0, 0

@@ -51,10 +51,11 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "render.json")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    catalogue = synthetic_catalogue_path(SyntheticWorldConfig(seed=0, min_diameter_km=2.0, region_deg=(-20, 20, -20, 20)))
+    world = SyntheticWorldConfig(seed=0, min_diameter_km=2.0, region_deg=(-20, 20, -20, 20))
+    catalogue = {name: synthetic_catalogue_path(world, world=name) for name in ("legacy", "moon")}
     sensor = dict(read_noise=0.003, shot_noise=0.008, blur_sigma_px=0.6)
-    setups = {"legacy": (load_terrain(str(catalogue)), legacy_render_config(**sensor)),
-              "moon": (load_terrain(str(catalogue), world="moon"), moon_render_config(**sensor))}
+    setups = {"legacy": (load_terrain(str(catalogue["legacy"])), legacy_render_config(**sensor)),
+              "moon": (load_terrain(str(catalogue["moon"]), world="moon"), moon_render_config(**sensor))}
     setups = {name: setups[name] for name in args.worlds}
     rows = []
     for size in args.sizes:

@@ -18,6 +18,10 @@ catalogue:
     seed: 0
     min_diameter_km: 2.0
     region_deg: null
+    # The world checkpoints/cda_cpu_moon.pt was trained and calibrated on: before the highland relief
+    # (docs/world.md), with a fixed exposure. true (the default) and render.exposure: auto, brightness: 0.95
+    # give today's moon world.
+    highland_relief: false
 render:
   world: moon
   bit_depth: 8

@@ -33,11 +33,10 @@ import pyarrow as pa
 
 from catalogue_tools.build import SyntheticWorldConfig, synthetic_catalogue_path
 from datagen.config import CameraConfig, load_orbit_config
-from datagen.masks import MaskConfig, read_catalogue_craters, write_ground_truth
+from datagen.masks import MaskConfig, occlusion_terrain, read_catalogue_craters, write_ground_truth
 from datagen.orbit import run_orbit
 from datagen.random_poses import RandomPoseConfig, sample_random_poses
 from datagen.render import MOON_RENDER_SETTINGS, RenderConfig, render_poses
-from datagen.terrain_sampling import load_terrain
 from stella.config import bounded, from_mapping, load_config, merge, parse_overrides, read_yaml_file, to_mapping
 from stella.errors import ConfigError, InputError
 from stella.geometry import Camera
@@ -327,7 +326,8 @@ def build_dataset(config: DatasetConfig, out_dir: str | Path, workers: int = 1, 
             raise InputError(f"{catalogue_path}: catalogue file not found (config field 'catalogue.path')")
         catalogue_origin = str(catalogue_path)
     else:
-        catalogue_path = synthetic_catalogue_path(config.catalogue.synthetic, progress=progress)
+        catalogue_path = synthetic_catalogue_path(config.catalogue.synthetic, progress=progress,
+                                                  world=config.masks.world)
         catalogue_origin = f"synthetic world {to_mapping(config.catalogue.synthetic)} (cached at {catalogue_path})"
     catalogue, _ = read_catalogue_craters(catalogue_path)
     out.mkdir(parents=True, exist_ok=True)
@@ -373,8 +373,7 @@ def build_dataset(config: DatasetConfig, out_dir: str | Path, workers: int = 1, 
     # Ground truth (the images just written are checked like external ones).
     t0 = time.perf_counter()
     in_process = workers == 1 and executor == "process"
-    terrain = (load_terrain(str(catalogue_used), dem=config.catalogue.dem)
-               if config.masks.check_terrain_occlusion and in_process else None)
+    terrain = occlusion_terrain(config.masks, catalogue_used, config.catalogue.dem) if in_process else None
     masks = write_ground_truth(out, poses, camera, catalogue, config.masks, terrain=terrain,
                                images_dir=out / "images" if render else None, progress=progress, workers=workers,
                                executor=executor,

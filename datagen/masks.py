@@ -535,13 +535,38 @@ def _mask_world(config: MaskConfig, catalogue_path: str | Path | None, dem: str 
     return load_terrain(str(catalogue_path), dem=str(dem) if dem else None, world="moon")
 
 
+def occlusion_terrain(config: MaskConfig, catalogue_path: str | Path, dem: str | Path | None = None) -> Any:
+    """The heights the line-of-sight test runs on: the labelled world's own (None without the test).
+
+    The moon world's terrain holds the highland relief its catalogue's rim heights were taken on
+    (docs/world.md); testing those rims against the legacy heights would bury the ones in its valleys.
+
+    Parameters
+    ----------
+    config : MaskConfig
+        ``check_terrain_occlusion`` and ``world``.
+    catalogue_path : str or pathlib.Path
+        The catalogue (its ``catalogue.meta.json`` beside it).
+    dem : str or pathlib.Path or None
+        Base DEM (None: the catalogue's own).
+
+    Returns
+    -------
+    terrain : catalogue_tools.dem.Terrain or None
+        The height model, or None when ``check_terrain_occlusion`` is off.
+    """
+    if not config.check_terrain_occlusion:
+        return None
+    return _mask_world(config, catalogue_path, dem) or load_terrain(str(catalogue_path), dem=str(dem) if dem else None)
+
+
 def _init_mask_files(catalogue_path: str, dem: str | None, camera: dict, config: MaskConfig,
                      images_dir: str | None) -> None:
     """Worker state loaded from files (each worker builds its own terrain and k-d trees)."""
     craters, _ = read_catalogue_craters(catalogue_path)
-    terrain = load_terrain(catalogue_path, dem=dem) if config.check_terrain_occlusion else None
-    _init_mask_objects(craters, Camera.from_dict(camera), config, terrain, images_dir,
-                       _mask_world(config, catalogue_path, dem))
+    world = _mask_world(config, catalogue_path, dem)
+    terrain = (world or load_terrain(catalogue_path, dem=dem)) if config.check_terrain_occlusion else None  # one build
+    _init_mask_objects(craters, Camera.from_dict(camera), config, terrain, images_dir, world)
 
 
 def _mask_item(item: tuple[int, np.ndarray, np.ndarray]) -> tuple[int, str | None, Any]:
@@ -732,7 +757,7 @@ def write_masks(dataset_dir: str | Path, catalogue_path: str | Path, config: Mas
     dataset = folder.root
     poses, camera = folder.poses, folder.camera
     craters, _ = read_catalogue_craters(catalogue_path)
-    terrain = load_terrain(str(catalogue_path), dem=str(dem) if dem else None) if config.check_terrain_occlusion else None
+    terrain = occlusion_terrain(config, catalogue_path, dem)
     images = Path(images_dir) if images_dir is not None else dataset / "images"
     if note is not None and not images.is_dir():
         note(f"note: {images} not found; writing ground truth for every pose")

@@ -139,7 +139,8 @@ LEGACY_RENDER_FIELDS = {"world": "legacy", "background_min_px": 1.0, "albedo_tex
                         "gain_sigma": 0.0, "exposure": "fixed", "vignetting": 0.0, "jpeg_quality": 0}
 #: The moon world's render settings beyond the world switch (docs/world.md, "Camera" and "Texture").
 MOON_RENDER_SETTINGS: dict[str, Any] = {"world": "moon", "albedo_texture": 0.08, "roughness_octaves": 5,
-                                        "exposure": "fixed", "exposure_sigma": 0.1, "gain_sigma": 0.2,
+                                        "exposure": "auto", "brightness": 0.95,
+                                        "exposure_sigma": 0.1, "gain_sigma": 0.2,
                                         "blur_sigma_px": 0.7,
                                         "read_noise": 0.003, "shot_noise": 0.008}
 

@@ -261,8 +261,12 @@ def _orbit_dataset(run_dir: Path, days: float, rendered: bool, workers: int, exe
     orbit_path = REPO_CONFIGS / "cresent365.yaml"
     in_world = world_overrides(world)
     base = load_dataset_config(config_path, in_world)
-    key = stage_key({"days": days, "rendered": rendered, "config": to_mapping(base)},
-                    {"config": config_path, "orbit": orbit_path})
+    inputs = {"config": config_path, "orbit": orbit_path}
+    if base.catalogue.path is None:  # the world's own catalogue (its rim heights depend on the world's terrain)
+        from catalogue_tools.build import synthetic_catalogue_path
+
+        inputs["catalogue"] = synthetic_catalogue_path(base.catalogue.synthetic, progress=False, world=base.masks.world)
+    key = stage_key({"days": days, "rendered": rendered, "config": to_mapping(base)}, inputs)
     outputs = [folder / "poses.parquet", folder / "gt_ellipses.parquet", folder / "camera.json"]
     if rendered:
         outputs.append(folder / "annotations.json")

@@ -248,3 +248,31 @@ def test_the_moon_training_dataset_config_is_multi_scale_and_labels_the_moon_wor
     config = load_dataset_config(CONFIGS / "moon_train.yaml")
     assert config.poses.random.altitude_range_km == (30.0, 200.0)
     assert (config.render.world, config.masks.world) == ("moon", "moon")
+
+
+def test_a_moon_world_dataset_carries_the_moon_catalogue_and_its_relief(tmp_path):
+    from datagen.dataset import world_overrides
+
+    runner = CliRunner()
+    env = {"STELLA_CACHE_DIR": str(tmp_path / "cache")}
+    moon_sets = [arg for item in world_overrides("moon") for arg in ("--set", item)]
+    out = tmp_path / "moon"
+    result = runner.invoke(make_app(), ["dataset", "--config", str(CONFIGS / "smoke.yaml"), "--out", str(out), *TINY,
+                                        *moon_sets], env=env)
+    assert result.exit_code == 0, result.output
+    meta = json.loads((out / "catalogue.meta.json").read_text())
+    assert meta["world"] == "moon" and meta["highland_relief"]["slope"] > 0
+    legacy = tmp_path / "legacy"
+    result = runner.invoke(make_app(), ["dataset", "--config", str(CONFIGS / "smoke.yaml"), "--out", str(legacy),
+                                        *TINY], env=env)
+    assert result.exit_code == 0, result.output
+    assert "highland_relief" not in json.loads((legacy / "catalogue.meta.json").read_text())
+    # The same craters; the moon copy's rim heights are on the moon terrain.
+    moon_rims, legacy_rims = (read_table(folder / "catalogue.parquet")["rim_height_m"].to_numpy() for folder in (out, legacy))
+    assert moon_rims.shape == legacy_rims.shape and not np.allclose(moon_rims, legacy_rims)
+    # highland_relief: false keeps the world of before (the legacy catalogue).
+    before = tmp_path / "before"
+    result = runner.invoke(make_app(), ["dataset", "--config", str(CONFIGS / "smoke.yaml"), "--out", str(before), *TINY,
+                                        *moon_sets, "--set", "catalogue.synthetic.highland_relief=false"], env=env)
+    assert result.exit_code == 0, result.output
+    assert (before / "catalogue.parquet").read_bytes() == (legacy / "catalogue.parquet").read_bytes()

@@ -139,3 +139,33 @@ def test_moon_world_has_fewer_featureless_blocks_than_legacy(table):
     before, after = featureless_fraction(legacy.image), featureless_fraction(new.image)
     assert before > 0.05  # measured 0.13
     assert after < 0.5 * before  # measured 0.04
+
+
+def test_the_rendered_surface_is_the_terrain_with_its_highland_relief(table):
+    # The ray-marched surface of the moon world lies on Terrain.height_at_unit, relief included: the
+    # labels and the catalogue's rim heights are taken on the same heights (background craters and
+    # pixel-scale roughness, which height_at_unit leaves out, are switched off here).
+    from catalogue_tools.relief import HighlandRelief
+
+    terrain = Terrain.from_catalogue(table, world="moon", seed=0, highland=HighlandRelief(seed=0))
+    terrain.background = None
+    camera = Camera.from_fov(160, 160, 40.0)
+    config = moon_render_config(**QUIET, roughness_slope=0.0, terrain_step_px=1)
+    pos, R, sun = _pose(0.3, 0.2, 40000.0, off_nadir_deg=20.0, sun_zenith_deg=60.0)
+    result = render_view(terrain, pos, R, sun, camera, config)
+    vv, uu = np.mgrid[0:camera.height_px, 0:camera.width_px]
+    rays = np.stack([(uu - camera.cx_px) / camera.fx_px, (vv - camera.cy_px) / camera.fy_px, np.ones(uu.shape)], -1)
+    rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+    points = (pos + (rays * result.range_m[..., None]).reshape(-1, 3) @ R.T)[result.hit.ravel()]
+    radius = np.linalg.norm(points, axis=1)
+    up = points / radius[:, None]
+    error = radius - MOON_RADIUS_M - terrain.height_at_unit(up)
+    relief = terrain.highland.height_at_unit(up, terrain.albedo_at_unit(up))
+    assert float(np.std(relief)) > 50.0  # the view holds hundreds of metres of it (measured: rms 129 m)
+    # Measured: 0.3 m median, 1.8 m at 95 % (against 175 / 409 m from the heights without the relief).
+    assert float(np.median(np.abs(error))) < 3.0, np.median(np.abs(error))
+    assert float(np.percentile(np.abs(error), 95)) < 10.0
+    # Without the relief the same view is another image.
+    terrain.highland = None
+    plain = render_view(terrain, pos, R, sun, camera, config)
+    assert float(np.mean(np.abs(plain.image - result.image))) > 0.01

@@ -1,0 +1,46 @@
+# configs/moon_calibration_orbit.yaml in today's moon world (the highland relief, the auto-exposing camera):
+#   datagen dataset --config configs/moon_calibration_orbit_relief.yaml --out runs/cal_orbit_relief --limit 80 --workers 2
+# Calibration renders of the moon world for `train calibrate` in the mission's own geometry: 80 images of
+# configs/moon_calibration_orbit_poses.yaml (CRESENT-365's orbit design 30 days on), rendered as `stella
+# evaluate --set world=moon` renders the orbit. The shipped checkpoints/cda_cpu_moon.pt holds this calibration
+# (README, "Navigation with it"): random poses (configs/moon_calibration.yaml) left a 0.2-0.3 px centre bias on
+# the evaluated orbit, whose camera looks forward along the track. About 5 minutes on 2 cores, then 3 of
+# calibration:
+#   datagen dataset --config configs/moon_calibration_orbit.yaml --out runs/cal_orbit/data --limit 80 --workers 2
+#   train calibrate --checkpoint checkpoints/cda_cpu_moon.pt --dataset runs/cal_orbit/data --split all \
+#     --out checkpoints/cda_cpu_moon.pt --workers 2
+name: moon_calibration_orbit
+seed: 0
+poses:
+  source: orbit
+  orbit_config: moon_calibration_orbit_poses.yaml
+catalogue:
+  path: null
+  synthetic:
+    seed: 0
+    min_diameter_km: 2.0
+    region_deg: null
+    highland_relief: true
+render:
+  world: moon
+  bit_depth: 8
+  terrain_step_px: 2
+  albedo_texture: 0.08
+  roughness_octaves: 5
+  exposure: auto
+  brightness: 0.95
+  exposure_sigma: 0.1
+  gain_sigma: 0.2
+  blur_sigma_px: 0.7
+  read_noise: 0.003
+  shot_noise: 0.008
+masks:
+  world: moon
+  min_b_px: 3.0
+  min_rim_fraction_in_image: 0.5
+  max_axis_ratio: 4.0
+  max_emission_angle_deg: 85.0
+split:
+  train: 0.0
+  val: 0.0
+  test: 1.0
