@@ -12,8 +12,10 @@ import torch
 
 CHECKPOINTS = Path(__file__).resolve().parents[2] / "checkpoints"
 SHIPPED = CHECKPOINTS / "cda_cpu.pt"
-#: (file, training config name, validation F1 that best.pt recorded when it was chosen)
-FILES = [(SHIPPED, "cda_cpu", 0.8), (CHECKPOINTS / "cda_cpu_moon.pt", "cda_cpu_moon", 0.5)]
+#: (file, training config name, validation F1 that best.pt recorded when it was chosen). The moon detector's
+#: validation split is of the moon world with its highland relief since stage 4 (recorded: 0.477; stage 3 had
+#: 0.539 on the world before the relief).
+FILES = [(SHIPPED, "cda_cpu", 0.8), (CHECKPOINTS / "cda_cpu_moon.pt", "cda_cpu_moon", 0.45)]
 
 
 @pytest.mark.parametrize("path, name, min_f1", FILES, ids=lambda v: getattr(v, "name", None))
