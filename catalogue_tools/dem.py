@@ -975,6 +975,10 @@ class Terrain:
         albedo = base_albedo * (1.0 + halo)
         return height.reshape(shape), albedo.reshape(shape)
 
+    def _highland_m(self, points_unit: np.ndarray) -> np.ndarray:
+        """The highland relief (m) at unit vectors (N, 3), weighted by the albedo map there."""
+        return self.highland.height_at_unit(points_unit, self.albedo_at_unit(points_unit))
+
     @property
     def dem_name(self) -> str | None:
         return None if self.dem is None else self.dem.name
@@ -1002,7 +1006,7 @@ class Terrain:
         if self.relief is not None:
             out += self.relief.height_at_unit(pts)
         if self.highland is not None:
-            out += self.highland.height_at_unit(pts, self.albedo_at_unit(pts))
+            out += self._highland_m(pts)
         return out.reshape(shape)
 
     def height_m(self, lat_deg: np.ndarray, lon_deg: np.ndarray) -> np.ndarray:
@@ -1025,8 +1029,7 @@ class Terrain:
         if self.relief is not None:
             out = out + self.relief.height_at_unit(latlon_to_unit(lat, lon).reshape(-1, 3)).reshape(lat.shape)
         if self.highland is not None:
-            pts = latlon_to_unit(lat, lon).reshape(-1, 3)
-            out = out + self.highland.height_at_unit(pts, self.albedo_at_unit(pts)).reshape(lat.shape)
+            out = out + self._highland_m(latlon_to_unit(lat, lon).reshape(-1, 3)).reshape(lat.shape)
         return out
 
     def radius_m(self, lat_deg: np.ndarray, lon_deg: np.ndarray) -> np.ndarray:
@@ -1071,6 +1074,5 @@ class Terrain:
         if self.relief is not None:
             out += self.relief.height_at_rims(centres_unit, a_m, rim_points_unit)
         if self.highland is not None:
-            flat = rim_points_unit.reshape(-1, 3)
-            out += self.highland.height_at_unit(flat, self.albedo_at_unit(flat)).reshape(k_count, n_points)
+            out += self._highland_m(rim_points_unit.reshape(-1, 3)).reshape(k_count, n_points)
         return out

@@ -654,8 +654,10 @@ def write_ground_truth(out_dir: str | Path, poses: PoseSet, camera: Camera, cata
         init, init_args = _init_mask_files, (str(catalogue_path), str(dem) if dem else None, camera.to_dict(),
                                              config, images_arg)
     else:
-        init, init_args = _init_mask_objects, (catalogue, camera, config, terrain, images_arg,
-                                               _mask_world(config, catalogue_path, dem))
+        # The occlusion terrain of a moon-world run is that world already (occlusion_terrain): build it once.
+        reuse = config.world == "moon" and getattr(terrain, "world", None) == "moon"
+        world = terrain if reuse else _mask_world(config, catalogue_path, dem)
+        init, init_args = _init_mask_objects, (catalogue, camera, config, terrain, images_arg, world)
     items = [(int(poses.image_id[row]), poses.position_moon[row], poses.R_moon_from_cam[row])
              for row in range(len(poses))]
     results = run_items(items, _mask_item, init=init, init_args=init_args, workers=workers, executor=executor,
