@@ -46,7 +46,7 @@ from training.tiles import (  # noqa: E402
     DEFAULT_OVERLAP_PX,
     DEFAULT_TILE_PX,
     box_iou,
-    detect_in_tiles,
+    detect_pyramid,
     ellipse_boxes,
 )
 
@@ -158,8 +158,8 @@ def score_nac(model, folder: Path, threshold: float, bias, args, overlay_dir: Pa
     for k, path in enumerate(images):
         image = read_grey_image(path)
         t0 = time.perf_counter()
-        ellipses, scores = detect_in_tiles(model, image, threshold, bias=bias, tile=args.tile, overlap=args.overlap,
-                                           scale=args.nac_scale)
+        ellipses, scores = detect_pyramid(model, image, threshold, bias=bias, tile=args.tile, overlap=args.overlap,
+                                          scale=args.nac_scale, levels=args.nac_pyramid)
         seconds.append(time.perf_counter() - t0)
         labels = read_nac_labels(path.with_suffix(".txt"))
         label_size = np.maximum(labels[:, 2] - labels[:, 0], labels[:, 3] - labels[:, 1])
@@ -190,7 +190,8 @@ def score_nac(model, folder: Path, threshold: float, bias, args, overlay_dir: Pa
     return {"images": len(images), "labels": n_lab, "detections": n_det, "true_positives": n_tp,
             "precision": precision, "recall": recall, "f1": f1, "detections_per_image": n_det / len(images),
             "labels_per_image": n_lab / len(images), "by_size": by_size,
-            "seconds_per_image": float(np.mean(seconds)), "scale": args.nac_scale}
+            "seconds_per_image": float(np.mean(seconds)), "scale": args.nac_scale,
+            "pyramid_levels": args.nac_pyramid}
 
 
 def score_wac(model, folder: Path, threshold: float, bias, args, overlay_dir: Path | None) -> dict:
@@ -201,8 +202,8 @@ def score_wac(model, folder: Path, threshold: float, bias, args, overlay_dir: Pa
             continue
         image = read_grey_image(image_path)
         t0 = time.perf_counter()
-        ellipses, scores = detect_in_tiles(model, image, threshold, bias=bias, tile=args.tile, overlap=args.overlap,
-                                           scale=args.wac_scale)
+        ellipses, scores = detect_pyramid(model, image, threshold, bias=bias, tile=args.tile, overlap=args.overlap,
+                                          scale=args.wac_scale, levels=args.wac_pyramid)
         seconds = time.perf_counter() - t0
         labels = read_wac_labels(label_path)
         found = found_wac(ellipses, labels)
@@ -213,7 +214,7 @@ def score_wac(model, folder: Path, threshold: float, bias, args, overlay_dir: Pa
                             "recall": float(found[in_bin].mean()) if in_bin.any() else None})
         out[pole] = {"labels": int(labels.shape[0]), "found": int(found.sum()), "recall": float(found.mean()),
                      "detections": int(ellipses.shape[0]), "by_size": by_size, "seconds": seconds,
-                     "scale": args.wac_scale}
+                     "scale": args.wac_scale, "pyramid_levels": args.wac_pyramid}
         if overlay_dir is not None:
             def draw(picture, labels=labels, found=found):
                 for (x, y, d), hit in zip(labels, found):
@@ -234,6 +235,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--overlap", type=int, default=DEFAULT_OVERLAP_PX)
     parser.add_argument("--nac-scale", type=float, default=1.0, help="Resampling of the NAC images before detection.")
     parser.add_argument("--wac-scale", type=float, default=1.0, help="Resampling of the WAC mosaics before detection.")
+    parser.add_argument("--nac-pyramid", type=int, default=1,
+                        help="Image-pyramid levels on the NAC images (training/tiles.py, detect_pyramid; 1: none).")
+    parser.add_argument("--wac-pyramid", type=int, default=1, help="Image-pyramid levels on the WAC mosaics.")
     parser.add_argument("--sets", nargs="+", default=["nac", "wac"], choices=["nac", "wac"])
     parser.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "real.json")
     parser.add_argument("--overlay-dir", type=Path, default=None, help="Write one overlay picture per set here.")
@@ -261,7 +265,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"checkpoint {args.checkpoint} ({args.label}), threshold {threshold:.2f} ({result['threshold_source']})")
     if "nac_train" in result:
         r = result["nac_train"]
-        print(f"\nLRO NAC (nac_train, {r['images']} images, labels >= 8 px, box IoU >= 0.5), scale {r['scale']:g}")
+        print(f"\nLRO NAC (nac_train, {r['images']} images, labels >= 8 px, box IoU >= 0.5), scale {r['scale']:g}, "
+              f"pyramid levels {r['pyramid_levels']}")
         print("| precision | recall | F1 | det/img | labels/img | s/image |\n|---|---|---|---|---|---|")
         print(f"| {r['precision']:.3f} | {r['recall']:.3f} | {r['f1']:.3f} | {r['detections_per_image']:.1f} | "
               f"{r['labels_per_image']:.1f} | {r['seconds_per_image']:.2f} |")
@@ -271,7 +276,8 @@ def main(argv: list[str] | None = None) -> int:
             rec = "-" if row["recall"] is None else f"{row['recall']:.3f}"
             print(f"| {lo:g}-{hi:g} | {row['labels']} | {row['detections']} | {rec} |".replace("-1e+09", "+"))
     if "wac_polar" in result:
-        print("\nLROC WAC polar mosaics (Head et al. 2010 craters >= 20 km; recall only)")
+        levels = {r["pyramid_levels"] for r in result["wac_polar"].values()}.pop()
+        print(f"\nLROC WAC polar mosaics (Head et al. 2010 craters >= 20 km; recall only), pyramid levels {levels}")
         print("| pole | labels | found | recall | detections | s |\n|---|---|---|---|---|---|")
         for pole, r in result["wac_polar"].items():
             print(f"| {pole} | {r['labels']} | {r['found']} | {r['recall']:.3f} | {r['detections']} | {r['seconds']:.1f} |")

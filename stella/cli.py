@@ -105,6 +105,9 @@ def detect_command(
     scale: Optional[float] = typer.Option(None, "--scale", help="Resample each image by this factor before "
                                           "detection (ellipses are mapped back), for imagery far finer or coarser "
                                           "than the training renders (default 1)."),
+    pyramid: Optional[int] = typer.Option(None, "--pyramid", help="Image-pyramid levels: detect also at 1/2, 1/4, ... "
+                                          "of --scale, each level keeping the craters of its own size window, so "
+                                          "that craters wider than ~11 px semi-major axis are found (default 1)."),
     device: str = device_option(),
     workers: int = workers_option(),
     executor: str = executor_option(),
@@ -128,9 +131,10 @@ def detect_command(
     if threshold is not None and not 0.0 <= threshold <= 1.0:
         raise InputError(f"--threshold, {threshold!r}: must lie in [0, 1]")
     tiling = None
-    if images is not None or (tile, overlap, scale) != (None, None, None):
+    if images is not None or (tile, overlap, scale, pyramid) != (None, None, None, None):
         tiling = TileSettings(DEFAULT_TILE_PX if tile is None else tile,
-                              DEFAULT_OVERLAP_PX if overlap is None else overlap, 1.0 if scale is None else scale)
+                              DEFAULT_OVERLAP_PX if overlap is None else overlap, 1.0 if scale is None else scale,
+                              1 if pyramid is None else pyramid)
         if tiling.problem():
             raise InputError(tiling.problem())
     sun, size, notes = None, None, []  # notes: printed once every input has passed its checks

@@ -40,7 +40,7 @@ from training.inference import (  # noqa: F401 (MIN_SEMI_MINOR_PX and sun_in_ima
     prediction_to_ellipses,
     sun_in_images,
 )
-from training.tiles import TileSettings, detect_in_tiles
+from training.tiles import TileSettings, detect_pyramid
 
 DETECTION_COLUMNS = ("image_id", "x_px", "y_px", "a_px", "b_px", "theta_rad", "score")
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".jpg", ".jpeg")
@@ -245,9 +245,9 @@ def _detect_task(item: tuple[int, str, float, tuple]) -> tuple[int, np.ndarray, 
     if tiling is not None:  # real imagery: any size, format and scale (training/tiles.py)
         image = read_grey_image(path)
         started = time.perf_counter()
-        ellipses, scores = detect_in_tiles(_WORKER["model"], image, threshold, bias=np.asarray(offsets, dtype=float),
-                                           tile=tiling.tile, overlap=tiling.overlap, scale=tiling.scale,
-                                           device=_WORKER["device"])
+        ellipses, scores = detect_pyramid(_WORKER["model"], image, threshold, bias=np.asarray(offsets, dtype=float),
+                                          tile=tiling.tile, overlap=tiling.overlap, scale=tiling.scale,
+                                          levels=tiling.levels, device=_WORKER["device"])
         return int(image_id), ellipses, scores, time.perf_counter() - started
     image = load_image(path)
     started = time.perf_counter()
@@ -353,7 +353,8 @@ def detect_images(checkpoint: str | Path, items: Sequence[tuple[int, Path]], out
             warn(line)
         results = run_items(plan.tasks, _detect_task, init=_init_detector,
                             init_args=(str(checkpoint), device, threads,
-                                       None if tiling is None else (tiling.tile, tiling.overlap, tiling.scale)),
+                                       None if tiling is None else (tiling.tile, tiling.overlap, tiling.scale,
+                                                                     tiling.levels)),
                             workers=workers, executor=executor,
                             ray_address=ray_address, chunk_size=CHUNK_IMAGES, chunk_dir=plan.chunk_dir, key=plan.key,
                             progress="detect" if progress else None, unit="image")
@@ -377,6 +378,7 @@ class DetectionPlan:
     key: dict              # resume key of the part files
     chunk_dir: Path        # the part files, beside ``out``
     chunk_size: int = CHUNK_IMAGES  # images per part file
+    levels: int = 1        # image-pyramid levels (training/tiles.py)
 
 
 def _as_tuple(offsets: np.ndarray) -> tuple:
@@ -443,9 +445,9 @@ def plan_detection(checkpoint: str | Path, items: Sequence[tuple[int, Path]], ou
            "device": device, "ellipse_fit": ELLIPSE_FIT, "ellipse_offsets": offsets_sha,
            "min_semi_minor_px": MIN_SEMI_MINOR_PX}
     if tiling is not None:
-        key["tiling"] = [tiling.tile, tiling.overlap, tiling.scale]
+        key["tiling"] = tiling.key()
     return DetectionPlan(Path(checkpoint), ckpt, list(items), out, float(threshold), device, tasks, key,
-                         out.with_name(f".{out.name}.parts"))
+                         out.with_name(f".{out.name}.parts"), levels=1 if tiling is None else tiling.levels)
 
 
 def write_detections(plan: DetectionPlan, results: Sequence[tuple[int, np.ndarray, np.ndarray, float]],
@@ -508,8 +510,13 @@ def write_detections(plan: DetectionPlan, results: Sequence[tuple[int, np.ndarra
 def evaluate_and_detect(checkpoint: str | Path, dataset_dir: str | Path, detections_out: str | Path, *,
                         cda_out: str | Path | None = None, threshold: float | None = None, device: str = "cpu",
                         progress: bool = True, workers: int = 1, executor: str = "process",
-                        ray_address: str | None = None, threads: int | None = 1, source: str | None = None) -> dict:
+                        ray_address: str | None = None, threads: int | None = 1, source: str | None = None,
+                        pyramid: int = 1) -> dict:
     """One network run per image of a dataset gives both its detections table and the detector's metrics.
+
+    With ``pyramid`` > 1 the detections are those of an image pyramid (``stella detect --pyramid``):
+    that network run is its finest level and the coarser levels run after it; the metrics stay those
+    of the finest level (mask IoU needs the masks, which the pyramid's merge does not keep).
 
     Parameters
     ----------
@@ -540,19 +547,25 @@ def evaluate_and_detect(checkpoint: str | Path, dataset_dir: str | Path, detecti
         :func:`training.evaluation.evaluate_checkpoint`.
     source : str, optional
         Recorded in the detections manifest.
+    pyramid : int, default 1
+        Image-pyramid levels of the detections (1: the network run alone); part of the resume key.
 
     Returns
     -------
     dict
         :func:`training.evaluation.evaluate_checkpoint`'s report, with ``report["detect"]`` the
-        detection run's counts (``out``, ``images``, ``detections``, ``threshold``, ``seconds_per_image``).
+        detection run's counts (``out``, ``images``, ``detections``, ``threshold``, ``seconds_per_image``,
+        ``pyramid_levels``).
     """
     started = time.perf_counter()
     dataset = Dataset(dataset_dir)
     dataset.require("annotations.json")
     ids = dataset.split_ids("all")
+    tiling = None if pyramid == 1 else TileSettings(levels=int(pyramid))  # the pyramid alone: renders fit a tile
+    if tiling is not None and tiling.problem():
+        raise InputError(tiling.problem())
     plan = plan_detection(checkpoint, dataset_images(dataset, ids), detections_out, threshold, device,
-                          sun_in_images(dataset.poses), image_size=dataset_image_size(dataset))
+                          sun_in_images(dataset.poses), image_size=dataset_image_size(dataset), tiling=tiling)
     found: list = []
     with hold_output(plan.chunk_dir, output=plan.out):  # one live run per output
         report = evaluate_checkpoint(checkpoint, dataset.root, split="all", out=cda_out, device=device,
@@ -562,7 +575,8 @@ def evaluate_and_detect(checkpoint: str | Path, dataset_dir: str | Path, detecti
                                   started=started)
         remove_chunks(plan.chunk_dir)
     report["detect"] = {"out": str(result.out), "images": result.n_images, "detections": result.n_detections,
-                        "threshold": result.threshold, "seconds_per_image": result.seconds_per_image}
+                        "threshold": result.threshold, "seconds_per_image": result.seconds_per_image,
+                        "pyramid_levels": plan.levels}
     return report
 
 

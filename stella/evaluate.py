@@ -94,6 +94,9 @@ class EvaluateConfig:
     od_method: str = "core-6"
     #: Detector confidence threshold (null: the checkpoint's best-F1 threshold).
     detector_threshold: float | None = bounded(None, ge=0, le=1)
+    #: Image-pyramid levels of the detections (``stella detect --pyramid``; 1: the image as it is).
+    #: The detector's metrics in the report stay those of its finest level.
+    detector_pyramid: int = bounded(1, ge=1, le=8)
     locate: LocateConfig = field(default_factory=LocateConfig)
     od: ODConfig = field(default_factory=ODConfig)
     #: STELLA-OD: ``auto`` runs it on orbit datasets only (random poses have no orbit to fit).
@@ -671,7 +674,8 @@ def _checkpoint_detect_stage(state: _RunState) -> None:
     # The images by content (an image rewritten in place is a new input), and every setting.
     key = stage_key({"detector": "checkpoint", "threshold": config.detector_threshold, "device": state.device,
                      "ellipse_fit": ELLIPSE_FIT, "min_semi_minor_px": MIN_SEMI_MINOR_PX,
-                     "images": images_key(items, dataset_image_size(dataset))},
+                     "images": images_key(items, dataset_image_size(dataset)),
+                     **({"pyramid": config.detector_pyramid} if config.detector_pyramid > 1 else {})},
                     {"checkpoint": checkpoint, "annotations": annotations, "poses": state.poses_path,
                      "camera": state.camera_path})
 
@@ -682,7 +686,8 @@ def _checkpoint_detect_stage(state: _RunState) -> None:
         report = evaluate_and_detect(checkpoint, dataset.root, state.detections, cda_out=state.cda_metrics,
                                      threshold=config.detector_threshold, device=state.device,
                                      progress=state.progress, workers=state.workers, executor=state.executor,
-                                     ray_address=state.ray_address, source=str(dataset.root))
+                                     ray_address=state.ray_address, source=str(dataset.root),
+                                     pyramid=config.detector_pyramid)
         found = report["detect"]
         if found["detections"] == 0:
             raise InputError(f"{checkpoint}: the detector found no crater in {found['images']} images of "

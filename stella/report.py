@@ -877,6 +877,10 @@ def write_report(run_dir: Path, dataset: Dataset, detector: str, config, catalog
         rows = cda_rows(cda)
         note = (f"Threshold {cda['threshold']:.2f}; {cda['images']} images; "
                 f"{cda['seconds_per_image']:.2f} s per image inference. One-to-one matching at mask IoU > 0.5.")
+        levels = int(getattr(config, "detector_pyramid", 1))
+        if levels > 1:
+            note += (f" Navigation used the detections of a {levels}-level image pyramid; these metrics are of its "
+                     f"finest level.")
         sections.append(("Crater detection (the paper's Table 3)", markdown_table(CDA_HEADER, rows) + "\n\n" + note,
                          html_table(CDA_HEADER, rows) + f"<p>{inline_markdown_to_html(note)}</p>"))
     rows = pose_table_rows(metrics)

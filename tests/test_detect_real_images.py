@@ -85,10 +85,54 @@ def test_bad_tile_settings_are_one_line_each(smoke_images, tmp_path, capsys):
     root, items = smoke_images
     for flags, fragment in ((["--tile", "8"], "--tile, 8: must lie in [64, 8192] px"),
                             (["--tile", "256", "--overlap", "256"], "--overlap, 256: must lie in [0, --tile) px"),
-                            (["--scale", "0"], "--scale, 0.0: must lie in [1/64, 16]")):
+                            (["--scale", "0"], "--scale, 0.0: must lie in [1/64, 16]"),
+                            (["--pyramid", "9"], "--pyramid, 9: must be a whole number of levels in [1, 8]")):
         with pytest.raises(SystemExit) as info:
             run_app(stella_app, ["detect", "--checkpoint", str(CHECKPOINT), "--images", str(items[0][1].parent),
                                  "--out", str(tmp_path / "x.parquet"), "--no-progress", *flags])
         err = capsys.readouterr().err.strip().splitlines()
         assert info.value.code == 2 and err == [f"error: {fragment}"]
         assert not (tmp_path / "x.parquet").exists()
+
+
+def test_a_pyramid_run_names_its_levels_in_the_manifest_and_keeps_the_single_level_craters(smoke_images, tmp_path):
+    _, items = smoke_images
+    one = detect_images(CHECKPOINT, items, tmp_path / "one.parquet", progress=False, tiling=TileSettings())
+    detect_images(CHECKPOINT, items, tmp_path / "two.parquet", progress=False, tiling=TileSettings(levels=2))
+    manifest = json.loads((tmp_path / "two.manifest.json").read_text())
+    assert manifest["config"]["tiling"] == [1024, 128, 1.0, 2]
+    single, pyramid = _table(tmp_path / "one.parquet"), _table(tmp_path / "two.parquet")
+    from training.tiles import PYRAMID_HANDOFF_PX
+
+    def rows(t, sel):
+        return np.column_stack([t["image_id"][sel], t["x_px"][sel], t["y_px"][sel], t["a_px"][sel]])
+
+    # Below the handoff size every pyramid crater is one of the full-scale level's, unchanged; nearly all
+    # of those are kept (only a better-scored half-scale crater over the same box can drop one).
+    small_single = rows(single, single["a_px"] < PYRAMID_HANDOFF_PX)
+    small_pyramid = rows(pyramid, pyramid["a_px"] < PYRAMID_HANDOFF_PX)
+    distance = np.abs(small_pyramid[:, None, :] - small_single[None, :, :]).max(axis=2)
+    assert one.n_detections > 20 and np.all(distance.min(axis=1) < 1e-9)
+    assert len(small_pyramid) >= 0.9 * len(small_single)
+
+
+def test_stella_evaluate_s_pyramid_detections_are_stella_detect_s(smoke_images, tmp_path):
+    # evaluate_and_detect reuses its metric run of the network as the pyramid's finest level: the
+    # table it writes is the one `stella detect --pyramid 2` writes, and its metrics stay one level's.
+    from stella.detect import evaluate_and_detect
+
+    root, items = smoke_images
+    from training.inference import sun_in_images
+
+    detect_images(CHECKPOINT, items, tmp_path / "detect.parquet", progress=False, tiling=TileSettings(levels=2),
+                  sun=sun_in_images(Dataset(root / "data").poses))
+    both = evaluate_and_detect(CHECKPOINT, root / "data", tmp_path / "both.parquet", progress=False, pyramid=2)
+    single = evaluate_and_detect(CHECKPOINT, root / "data", tmp_path / "single.parquet", progress=False)
+    pyramid, alone = _table(tmp_path / "both.parquet"), _table(tmp_path / "detect.parquet")
+    assert both["detect"]["pyramid_levels"] == 2 and single["detect"]["pyramid_levels"] == 1
+    assert both["detect"]["detections"] != single["detect"]["detections"]
+    for column in ("image_id", "x_px", "y_px", "a_px", "b_px", "theta_rad", "score"):
+        np.testing.assert_allclose(pyramid[column], alone[column], rtol=0, atol=1e-9, err_msg=column)
+    assert both["table3"] == single["table3"]
+    with pytest.raises(Exception, match="--pyramid, 9"):
+        evaluate_and_detect(CHECKPOINT, root / "data", tmp_path / "x.parquet", progress=False, pyramid=9)

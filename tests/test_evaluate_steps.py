@@ -87,3 +87,13 @@ def test_the_od_stage_skipped_removes_its_record_and_output(tmp_path):
     assert not state.with_od and not state.od.exists() and "od" not in state.log.stages
     assert lines == ["[od] skipped: the poses are not epochs of one orbit (set run_od=always to force it)"]
     assert state.ran == []
+
+
+def test_the_detections_image_pyramid_is_a_bounded_whole_number_of_levels():
+    from stella.config import ConfigError, from_mapping
+
+    assert ev.EvaluateConfig().detector_pyramid == 1
+    assert from_mapping(ev.EvaluateConfig, {"detector_pyramid": 4}).detector_pyramid == 4
+    for bad, problem in ((0, "must be >= 1"), (9, "must be <= 8"), (2.5, "is not an integer")):
+        with pytest.raises(ConfigError, match=f"field 'detector_pyramid', value {bad}: {problem}"):
+            from_mapping(ev.EvaluateConfig, {"detector_pyramid": bad})

@@ -41,9 +41,10 @@ from training.checkpoint import (
     save_checkpoint,
     validate_checkpoint,
 )
-from training.data import annotations_by_image, ground_truth_rles, load_image, shown_annotations
+from training.data import annotations_by_image, ground_truth_rles, load_image, read_grey_image, shown_annotations
 from training.engine import SweepAccumulator, match_image
 from training.inference import predict, predicted_ellipse, prediction_to_ellipses, sun_in_images
+from training.tiles import detect_coarser_levels, merge_pyramid_levels
 from training.train import pick_validation_ids
 
 #: The paper's Table 3 (STELLA paper, section 5.2).
@@ -81,8 +82,9 @@ def _prf(tp: int, pred: int, gt: int) -> tuple[float, float, float]:
 _WORKER: dict = {}
 
 
-def _init_evaluator(checkpoint: str, dataset_dir: str, device: str, threads: int | None) -> None:
-    """Runner ``init``: the detector and the dataset's annotations, once per worker."""
+def _init_evaluator(checkpoint: str, dataset_dir: str, device: str, threads: int | None, levels: int = 1) -> None:
+    """Runner ``init``: the detector and the dataset's annotations, once per worker (``levels``: of
+    the image pyramid the detections of a ``detection_plan`` come from)."""
 
     if threads is not None:
         torch.set_num_threads(int(threads))
@@ -90,7 +92,7 @@ def _init_evaluator(checkpoint: str, dataset_dir: str, device: str, threads: int
     model, ckpt = load_detector(checkpoint, device=device)
     data = checkpoint_config(ckpt, checkpoint).data  # scored on the labels its training kept
     _WORKER.update(model=model, device=device, dataset=dataset, annotations=annotations_by_image(dataset),
-                   label_filter=(data.min_label_contrast, data.label_contrast_below_px))
+                   label_filter=(data.min_label_contrast, data.label_contrast_below_px), levels=int(levels))
 
 
 def _evaluate_image(image_id: int) -> dict:
@@ -101,11 +103,23 @@ def _evaluate_image(image_id: int) -> dict:
 def _evaluate_and_detect_image(task: tuple[int, str, float, tuple]) -> tuple[dict, tuple]:
     """Runner ``task`` of :func:`evaluate_checkpoint` with a ``detection_plan``: one network run gives
     both the evaluation record and the image's detections as ``stella detect`` writes them
-    (``task`` is one of the plan's tasks: image id, path, threshold, calibration offsets)."""
-    image_id, _, threshold, offsets = task
+    (``task`` is one of the plan's tasks: image id, path, threshold, calibration offsets). With an
+    image pyramid (``levels`` > 1) the detections are the pyramid's, that run of the network its
+    finest level (:func:`training.tiles.detect_coarser_levels`); the record stays that of the
+    finest level."""
+    image_id, path, threshold, offsets = task
     record, prediction = _evaluate_prediction(int(image_id))
-    ellipses, scores = prediction_to_ellipses(prediction.above(threshold), np.asarray(offsets, dtype=float))
-    return record, (int(image_id), ellipses, scores, record["seconds"])
+    bias = np.asarray(offsets, dtype=float)
+    ellipses, scores = prediction_to_ellipses(prediction.above(threshold), bias)
+    seconds = record["seconds"]
+    if _WORKER["levels"] > 1:
+        t0 = time.perf_counter()
+        # read as stella detect reads it (resampled in its own type), so both give the same craters
+        coarser = detect_coarser_levels(_WORKER["model"], read_grey_image(path), threshold, levels=_WORKER["levels"],
+                                        bias=bias, device=_WORKER["device"])
+        ellipses, scores = merge_pyramid_levels([(ellipses, scores), *coarser])
+        seconds += time.perf_counter() - t0
+    return record, (int(image_id), ellipses, scores, seconds)
 
 
 def _evaluate_prediction(image_id: int):
@@ -206,7 +220,8 @@ def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: 
     ckpt = load_checkpoint(checkpoint)
     ids = pick_validation_ids(dataset, split, limit)
     sun = sun_in_images(dataset.poses)  # (ux, uy, solar angle deg) per image
-    init_args = (str(checkpoint), str(dataset.root), device, threads)
+    init_args = (str(checkpoint), str(dataset.root), device, threads,
+                 1 if detection_plan is None else int(getattr(detection_plan, "levels", 1)))
     runner = {"workers": workers, "executor": executor, "ray_address": ray_address}
     if detection_plan is None:
         records = _network_records(ids, init_args, runner, progress)

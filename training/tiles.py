@@ -16,10 +16,18 @@ most ``tile`` px, so the network's memory does not grow with the image, and merg
    ``merge_iou``, by descending score) keeps the better one.
 5. Ellipses go back to the input image's pixels: with pixel centres at integers (docs/conventions.md),
    ``x = (x_s + 0.5) / scale - 0.5``, axes ``/ scale``.
+
+An image pyramid (:func:`detect_pyramid`, ``levels > 1``) runs the same at ``scale``, ``scale / 2``,
+``scale / 4``, ...: the network finds craters best when their semi-major axis is a few to about ten
+pixels and hardly at all beyond a few tens (``benchmarks/bench_pyramid.py``), so each level keeps
+only the craters of its own size window, from :data:`PYRAMID_HANDOFF_PX` / 2 to
+:data:`PYRAMID_HANDOFF_PX` px at that level (the finest level everything below, the coarsest
+everything above), and the levels are merged as the tiles are.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -35,6 +43,13 @@ DEFAULT_TILE_PX = 1024
 DEFAULT_OVERLAP_PX = 128
 #: Merged detections whose bounding boxes overlap more than this are one crater (the better score kept).
 MERGE_IOU = 0.5
+#: Semi-major axis (px, at a pyramid level) from which a crater is left to the next coarser level.
+#: Chosen on the validation split of the moon world's training renders (``benchmarks/bench_pyramid.py``):
+#: the detector's F1 at full scale is best for 6-11 px and lower than at half scale from 11.3 px on,
+#: and the same holds between every pair of neighbouring levels.
+PYRAMID_HANDOFF_PX = 8.0 * math.sqrt(2.0)
+#: A pyramid level whose image would be shorter than this (px) on a side is not run.
+PYRAMID_MIN_SIDE_PX = 64
 
 
 @dataclass(frozen=True)
@@ -44,6 +59,8 @@ class TileSettings:
     tile: int = DEFAULT_TILE_PX
     overlap: int = DEFAULT_OVERLAP_PX
     scale: float = 1.0
+    #: Levels of the image pyramid (1: the image at ``scale`` only; :func:`detect_pyramid`).
+    levels: int = 1
 
     def problem(self) -> str | None:
         """What is wrong with these settings, as ``flag, value: problem`` (None when they are valid).
@@ -59,7 +76,13 @@ class TileSettings:
             return f"--overlap, {self.overlap!r}: must lie in [0, --tile) px"
         if not (np.isfinite(self.scale) and 1 / 64 <= self.scale <= 16):
             return f"--scale, {self.scale!r}: must lie in [1/64, 16]"
+        if not (isinstance(self.levels, int) and 1 <= self.levels <= 8):
+            return f"--pyramid, {self.levels!r}: must be a whole number of levels in [1, 8]"
         return None
+
+    def key(self) -> list:
+        """What names these settings in resume keys: ``[tile, overlap, scale]`` and the levels when > 1."""
+        return [self.tile, self.overlap, self.scale] + ([self.levels] if self.levels > 1 else [])
 
 
 @dataclass(frozen=True)
@@ -302,3 +325,158 @@ def detect_in_tiles(model: torch.nn.Module, image: np.ndarray, threshold: float,
         ellipses[:, 1] = (ellipses[:, 1] + 0.5) / scale - 0.5
         ellipses[:, 2:4] /= scale
     return ellipses, scores
+
+
+def pyramid_window(level: int, levels: int, handoff_px: float = PYRAMID_HANDOFF_PX) -> tuple[float, float]:
+    """Semi-major axes (px at the level) that pyramid level ``level`` of ``levels`` keeps: ``[lo, hi)``.
+
+    Parameters
+    ----------
+    level : int
+        0 for the finest level (the image at ``scale``), ``levels - 1`` for the coarsest.
+    levels : int
+        Levels in all.
+    handoff_px : float
+        Where a crater passes to the next coarser level (:data:`PYRAMID_HANDOFF_PX`).
+
+    Returns
+    -------
+    lo, hi : float
+        ``handoff / 2`` to ``handoff``; 0 for the finest level, infinity for the coarsest.
+    """
+    lo = 0.0 if level == 0 else 0.5 * handoff_px
+    hi = math.inf if level == levels - 1 else handoff_px
+    return lo, hi
+
+
+def detect_pyramid(model: torch.nn.Module, image: np.ndarray, threshold: float, *, levels: int = 1,
+                   bias: np.ndarray | None = None, tile: int = DEFAULT_TILE_PX, overlap: int = DEFAULT_OVERLAP_PX,
+                   scale: float = 1.0, device: str | torch.device = "cpu", merge_iou: float = MERGE_IOU,
+                   handoff_px: float = PYRAMID_HANDOFF_PX) -> tuple[np.ndarray, np.ndarray]:
+    """Detect craters at ``levels`` scales, each keeping its own size window, merged (module docstring).
+
+    Level ``k`` is :func:`detect_in_tiles` at ``scale / 2**k``; it keeps the detections whose
+    semi-major axis at that scale lies in :func:`pyramid_window`. Levels whose image would be
+    shorter than :data:`PYRAMID_MIN_SIDE_PX` on a side are not run (the coarsest run level then keeps
+    everything above its lower bound).
+
+    Parameters
+    ----------
+    model : torch.nn.Module
+        The Mask R-CNN of a ``train cda`` checkpoint.
+    image : numpy.ndarray of shape (H, W)
+        Grey levels: uint8, uint16, or float in [0, 1].
+    threshold : float
+        Confidence threshold in [0, 1].
+    bias : numpy.ndarray of shape (4,) or (5,), optional
+        The checkpoint's ellipse calibration (as :func:`detect_in_tiles`).
+    tile, overlap : int
+        Tile side and overlap, px of each level's resampled image.
+    scale : float
+        The finest level's resampling (level ``k`` is at ``scale / 2**k``).
+    device : str or torch.device
+        Where the network runs.
+    merge_iou : float
+        Bounding-box IoU above which two merged detections are one crater.
+    levels : int
+        Levels in all (1: :func:`detect_in_tiles` alone).
+    handoff_px : float
+        Semi-major axis (px at a level) from which a crater is left to the next level.
+
+    Returns
+    -------
+    ellipses : numpy.ndarray of shape (N, 5)
+        ``[x_px, y_px, a_px, b_px, theta_rad]`` in the input image's pixels, by descending score.
+    scores : numpy.ndarray of shape (N,)
+        Their confidences.
+    """
+    finest = detect_in_tiles(model, image, threshold, bias=bias, tile=tile, overlap=overlap, scale=scale,
+                             device=device, merge_iou=merge_iou)
+    if levels <= 1:
+        return finest
+    coarser = detect_coarser_levels(model, image, threshold, levels=levels, bias=bias, tile=tile, overlap=overlap,
+                                    scale=scale, device=device, merge_iou=merge_iou)
+    return merge_pyramid_levels([finest, *coarser], merge_iou, handoff_px, scale)
+
+
+def pyramid_levels_run(height: int, width: int, scale: float, levels: int) -> list[int]:
+    """The pyramid levels run on an image: 0, and each coarser level whose image is long enough.
+
+    Parameters
+    ----------
+    height, width : int
+        The input image's size, px.
+    scale : float
+        The finest level's resampling.
+    levels : int
+        Levels asked for.
+
+    Returns
+    -------
+    list of int
+        0, then each ``k < levels`` whose image (at ``scale / 2**k``) is at least
+        :data:`PYRAMID_MIN_SIDE_PX` on its short side.
+    """
+    return [k for k in range(max(1, levels)) if k == 0 or min(height, width) * scale / 2 ** k >= PYRAMID_MIN_SIDE_PX]
+
+
+def detect_coarser_levels(model: torch.nn.Module, image: np.ndarray, threshold: float, *, levels: int,
+                          bias: np.ndarray | None = None, tile: int = DEFAULT_TILE_PX,
+                          overlap: int = DEFAULT_OVERLAP_PX, scale: float = 1.0, device: str | torch.device = "cpu",
+                          merge_iou: float = MERGE_IOU) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Levels 1, 2, ... of the pyramid (:func:`detect_in_tiles` at ``scale / 2**k``), for a caller that
+    has level 0 already (``stella evaluate`` has it from the network run its metrics come from).
+
+    Parameters
+    ----------
+    model, image, threshold, bias, tile, overlap, scale, device, merge_iou : as :func:`detect_pyramid`
+        The same settings as the pyramid's finest level was run with.
+    levels : int
+        Levels in all, level 0 included (:func:`pyramid_levels_run` says which are run).
+
+    Returns
+    -------
+    list of (numpy.ndarray of shape (N_k, 5), numpy.ndarray of shape (N_k,))
+        Ellipses (input image pixels) and scores of each coarser level run, finest first; for
+        :func:`merge_pyramid_levels` after level 0.
+    """
+    height, width = image.shape[:2]
+    return [detect_in_tiles(model, image, threshold, bias=bias, tile=tile, overlap=overlap, scale=scale / 2 ** k,
+                            device=device, merge_iou=merge_iou)
+            for k in pyramid_levels_run(height, width, scale, levels)[1:]]
+
+
+def merge_pyramid_levels(per_level: list[tuple[np.ndarray, np.ndarray]], merge_iou: float = MERGE_IOU,
+                         handoff_px: float = PYRAMID_HANDOFF_PX, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """The pyramid's detections from each level's: the size windows, then one merge.
+
+    Parameters
+    ----------
+    per_level : list of (numpy.ndarray of shape (N_k, 5), numpy.ndarray of shape (N_k,))
+        Ellipses (input image pixels) and scores of levels 0, 1, ... (level k at ``scale / 2**k``).
+    merge_iou : float
+        Bounding-box IoU above which two detections are one crater (the better score kept).
+    handoff_px : float
+        Semi-major axis (px at a level) from which a crater is left to the next level.
+    scale : float
+        The finest level's resampling.
+
+    Returns
+    -------
+    ellipses : numpy.ndarray of shape (N, 5)
+        The kept ellipses, by descending score.
+    scores : numpy.ndarray of shape (N,)
+        Their confidences.
+    """
+    found, confidences = [], []
+    for k, (ellipses, scores) in enumerate(per_level):
+        lo, hi = pyramid_window(k, len(per_level), handoff_px)
+        a_level = np.asarray(ellipses, dtype=float).reshape(-1, 5)[:, 2] * scale / 2 ** k
+        own = (a_level >= lo) & (a_level < hi)
+        found.append(np.asarray(ellipses, dtype=float).reshape(-1, 5)[own])
+        confidences.append(np.asarray(scores, dtype=float)[own])
+    ellipses, scores = np.concatenate(found), np.concatenate(confidences)
+    if not len(scores):
+        return np.zeros((0, 5)), np.zeros(0)
+    keep = suppress_duplicates(ellipses, scores, merge_iou)
+    return ellipses[keep], scores[keep]

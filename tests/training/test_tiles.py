@@ -6,7 +6,16 @@ import numpy as np
 import pytest
 
 import training.tiles as tiles
-from training.tiles import box_iou, ellipse_boxes, suppress_duplicates, tile_grid, tile_starts
+from training.tiles import (
+    PYRAMID_HANDOFF_PX,
+    TileSettings,
+    box_iou,
+    ellipse_boxes,
+    pyramid_window,
+    suppress_duplicates,
+    tile_grid,
+    tile_starts,
+)
 
 
 def test_tiles_are_full_size_cover_the_image_and_the_last_is_aligned_with_its_edge():
@@ -96,3 +105,53 @@ def test_every_crater_is_found_once_across_tiles_and_mapped_back_through_the_sca
         k = int(np.argmin(d))
         np.testing.assert_allclose(found[k, 2:4], crater[2:4], rtol=1e-12)
     assert np.all(np.diff(scores) <= 0)  # merged, by descending score
+
+
+def test_pyramid_windows_split_the_sizes_between_levels():
+    h = PYRAMID_HANDOFF_PX
+    assert pyramid_window(0, 1) == (0.0, np.inf)
+    assert pyramid_window(0, 3) == (0.0, h) and pyramid_window(1, 3) == (h / 2, h) and pyramid_window(2, 3) == (h / 2, np.inf)
+    # in the input image's pixels, the windows of levels 0, 1, 2 meet without gaps: [0, h), [h, 2h), [2h, inf)
+    bounds = [(lo * 2 ** k, hi * 2 ** k) for k, (lo, hi) in enumerate(pyramid_window(k, 3) for k in range(3))]
+    assert bounds == [(0.0, h), (h, 2 * h), (2 * h, np.inf)]
+    assert TileSettings(levels=0).problem() == "--pyramid, 0: must be a whole number of levels in [1, 8]"
+    assert TileSettings().key() == [1024, 128, 1.0] and TileSettings(levels=3).key() == [1024, 128, 1.0, 3]
+
+
+def test_a_pyramid_finds_craters_far_larger_than_the_detector_sees_once_each(monkeypatch):
+    """A stand-in detector that sees craters of 3-20 px semi-major axis only, as the network nearly does."""
+    rng = np.random.default_rng(2)
+    accepted: list[list[float]] = []
+    while len(accepted) < 120:
+        x, y, a = rng.uniform(0, 1024), rng.uniform(0, 1024), float(np.exp(rng.uniform(np.log(3), np.log(150))))
+        if all(np.hypot(x - c[0], y - c[1]) > 1.2 * (a + c[2]) for c in accepted):
+            accepted.append([x, y, a, 0.9 * a, 0.0])
+    craters = np.array(accepted)
+    image = np.zeros((1024, 1024), dtype=np.uint8)
+    scale_seen = []
+
+    def fake_predict(model, pieces, device="cpu", min_score=None):
+        scale_seen.append(pieces[0].shape[0] / 1024)
+        return [_Seen(craters, None)]
+
+    def fake_ellipses(prediction, bias=None):
+        s = scale_seen[-1]
+        e = prediction.craters.copy()
+        e[:, :2] = (e[:, :2] + 0.5) * s - 0.5
+        e[:, 2:4] *= s
+        seen = (e[:, 2] >= 3) & (e[:, 2] <= 20)
+        return e[seen], 1.0 - 0.001 * np.arange(int(seen.sum()))
+
+    monkeypatch.setattr(tiles, "predict", fake_predict)
+    monkeypatch.setattr(tiles, "prediction_to_ellipses", fake_ellipses)
+    single, _ = tiles.detect_pyramid(None, image, 0.5, levels=1)
+    found, scores = tiles.detect_pyramid(None, image, 0.5, levels=4)
+    assert scale_seen[-4:] == [1.0, 0.5, 0.25, 0.125]
+    assert single[:, 2].max() <= 20 and (craters[:, 2] > 20).sum() > 20
+    # With four levels every crater of 3-160 px is found exactly once, at its place and size.
+    assert len(found) == len(craters)
+    for crater in craters:
+        d = np.hypot(found[:, 0] - crater[0], found[:, 1] - crater[1])
+        k = int(np.argmin(d))
+        assert d[k] < 1e-6 and abs(found[k, 2] - crater[2]) < 1e-9 * crater[2] + 1e-9
+    assert np.all(np.diff(scores) <= 0)

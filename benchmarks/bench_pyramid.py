@@ -1,0 +1,144 @@
+"""The detector by crater size at each level of an image pyramid, and the pyramid's merge (training/tiles.py).
+
+On a ``datagen dataset`` split (by default the validation split: what the pyramid's handoff size
+is chosen on), each image is run through :func:`training.tiles.detect_in_tiles` at ``1, 1/2,
+1/4, ...`` of its size (``--levels``), and every level's detections are scored against the
+ground-truth ellipses by crater size (semi-major axis ``a`` in the image's pixels): a detection
+matches an unmatched ground-truth crater when their ellipses' bounding boxes overlap with IoU >=
+0.5, greedily by descending score (the rule of ``bench_real.py``). It prints, per size bin, each
+level's F1 and the pyramid's (:func:`training.tiles.merge_pyramid_levels`: each level keeps the
+craters of its own size window, ``PYRAMID_HANDOFF_PX`` / 2 to ``PYRAMID_HANDOFF_PX`` at that
+level), and writes JSON.
+
+    python benchmarks/bench_pyramid.py --dataset runs/moon_train_relief --split val \\
+        --checkpoint checkpoints/cda_cpu_moon.pt [--levels 4] [--limit N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from bench_real import match_boxes  # noqa: E402
+
+from stella.detect import images_of_dataset  # noqa: E402
+from stella.errors import InputError  # noqa: E402
+from stella.io import atomic_write_json  # noqa: E402
+from stella.io.dataset import Dataset  # noqa: E402
+from training.checkpoint import image_offsets, load_detector  # noqa: E402
+from training.data import read_grey_image  # noqa: E402
+from training.tiles import PYRAMID_HANDOFF_PX, detect_in_tiles, ellipse_boxes, merge_pyramid_levels  # noqa: E402
+
+#: Semi-major-axis bins (px): half-octaves around the handoff size.
+SIZE_BINS_PX = [0.0, 4.0, 5.66, 8.0, 11.3, 16.0, 22.6, 32.0, 45.3, 64.0, np.inf]
+
+
+def score_by_size(runs: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> dict:
+    """P / R / F1 overall and per :data:`SIZE_BINS_PX` bin of ``(detections, scores, ground truth)`` per image."""
+    bins = np.asarray(SIZE_BINS_PX)
+    n_bins = len(bins) - 1
+    labels, found, detections, true = (np.zeros(n_bins, dtype=int) for _ in range(4))
+    for ellipses, scores, truth in runs:
+        matched = match_boxes(ellipse_boxes(ellipses), scores, ellipse_boxes(truth))
+        is_tp = np.zeros(len(ellipses), dtype=bool)
+        is_tp[matched[matched >= 0]] = True
+        gt_bin = np.clip(np.digitize(truth[:, 2], bins) - 1, 0, n_bins - 1)
+        det_bin = np.clip(np.digitize(ellipses[:, 2], bins) - 1, 0, n_bins - 1)
+        labels += np.bincount(gt_bin, minlength=n_bins)
+        found += np.bincount(gt_bin, weights=matched >= 0, minlength=n_bins).astype(int)
+        detections += np.bincount(det_bin, minlength=n_bins)
+        true += np.bincount(det_bin, weights=is_tp, minlength=n_bins).astype(int)
+
+    def prf(tp_det: int, n_det: int, tp_lab: int, n_lab: int) -> tuple[float, float, float]:
+        p = tp_det / n_det if n_det else 0.0
+        r = tp_lab / n_lab if n_lab else 0.0
+        return p, r, (2 * p * r / (p + r) if p + r else 0.0)
+
+    p, r, f = prf(int(true.sum()), int(detections.sum()), int(found.sum()), int(labels.sum()))
+    rows = []
+    for b in range(n_bins):
+        pb, rb, fb = prf(int(true[b]), int(detections[b]), int(found[b]), int(labels[b]))
+        rows.append({"a_px": [float(bins[b]), float(bins[b + 1])], "labels": int(labels[b]),
+                     "detections": int(detections[b]), "precision": pb, "recall": rb, "f1": fb})
+    return {"precision": p, "recall": r, "f1": f, "labels": int(labels.sum()), "detections": int(detections.sum()),
+            "by_size": rows}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--dataset", type=Path, required=True, help="A datagen dataset (images, gt_ellipses.parquet).")
+    parser.add_argument("--split", default="val", help="Its split to score (default val; 'all' for every image).")
+    parser.add_argument("--checkpoint", type=Path, default=ROOT / "checkpoints" / "cda_cpu_moon.pt")
+    parser.add_argument("--levels", type=int, default=4)
+    parser.add_argument("--limit", type=int, default=None, help="Only the first N images of the split.")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "pyramid.json")
+    args = parser.parse_args(argv)
+    try:
+        if not 1 <= args.levels <= 8:
+            raise InputError(f"--levels, {args.levels!r}: must lie in [1, 8]")
+        torch.set_num_threads(args.threads)
+        dataset = Dataset(args.dataset)
+        items = images_of_dataset(dataset, None if args.split == "all" else args.split)[: args.limit]
+        if not items:
+            raise InputError(f"--split, {args.split!r}: no images in {args.dataset}")
+        gt_path = args.dataset / "gt_ellipses.parquet"
+        if not gt_path.is_file():
+            raise InputError(f"{gt_path}: missing (the dataset's ground truth)")
+        gt = pq.read_table(gt_path, columns=["image_id", "x_px", "y_px", "a_px", "b_px", "theta_rad"]).to_pydict()
+        gt_ids = np.asarray(gt["image_id"])
+        gt_ellipses = np.stack([np.asarray(gt[k], dtype=float) for k in ("x_px", "y_px", "a_px", "b_px", "theta_rad")], 1)
+        model, ckpt = load_detector(args.checkpoint)
+        threshold = float(ckpt.get("threshold", 0.5))
+        bias = np.asarray(image_offsets(ckpt, None), dtype=float)
+    except InputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    started = time.perf_counter()
+    per_level: list[list] = [[] for _ in range(args.levels)]
+    merged, seconds = [], np.zeros(args.levels)
+    for image_id, path in items:
+        image = read_grey_image(path)
+        truth = gt_ellipses[gt_ids == image_id]
+        levels = []
+        for k in range(args.levels):
+            t0 = time.perf_counter()
+            ellipses, scores = detect_in_tiles(model, image, threshold, bias=bias, scale=1.0 / 2 ** k)
+            seconds[k] += time.perf_counter() - t0
+            levels.append((ellipses, scores))
+            per_level[k].append((ellipses, scores, truth))
+        merged.append((*merge_pyramid_levels(levels), truth))
+    result = {"checkpoint": str(args.checkpoint), "dataset": str(args.dataset), "split": args.split,
+              "images": len(items), "threshold": threshold, "handoff_px": PYRAMID_HANDOFF_PX,
+              "levels": [{"scale": 1.0 / 2 ** k, "seconds_per_image": seconds[k] / len(items),
+                          **score_by_size(per_level[k])} for k in range(args.levels)],
+              "pyramid": score_by_size(merged), "wall_s": time.perf_counter() - started}
+    print(f"{args.checkpoint} on {args.dataset} ({args.split}, {len(items)} images), threshold {threshold:.2f}; "
+          f"handoff {PYRAMID_HANDOFF_PX:.1f} px")
+    head = " | ".join(f"1/{2 ** k}" for k in range(args.levels))
+    print(f"| a px | labels | F1 at {head} | pyramid F1 (P / R) |\n|---|---|" + "---|" * args.levels + "---|")
+    for b, row in enumerate(result["pyramid"]["by_size"]):
+        lo, hi = row["a_px"]
+        cells = " | ".join(f"{lv['by_size'][b]['f1']:.2f}" for lv in result["levels"])
+        print(f"| {lo:g}-{hi:g} | {row['labels']} | {cells} | {row['f1']:.2f} ({row['precision']:.2f} / "
+              f"{row['recall']:.2f}) |".replace("-inf", "+"))
+    cells = " | ".join(f"{lv['f1']:.3f}" for lv in result["levels"])
+    pyr = result["pyramid"]
+    print(f"| all | {pyr['labels']} | {cells} | {pyr['f1']:.3f} ({pyr['precision']:.3f} / {pyr['recall']:.3f}) |")
+    print("seconds per image by level: " + ", ".join(f"{lv['seconds_per_image']:.2f}" for lv in result["levels"]))
+    atomic_write_json(args.json, result)
+    print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
