@@ -19,7 +19,11 @@ images; ``benchmarks/results/realism.json`` gets every number:
    boresight ground point as the CRESENT-365 filter): the featureless fraction (target <= 3 %).
 3. **Labels** (``--labels-n`` CRESENT+-like 1024 x 1024 poses, 100 km, 20-65 deg off nadir):
    ground-truth craters per image, legacy against moon, and the cumulative SFD slope of the
-   moon labels' diameters between ``--sfd-range`` km (across the catalogue's 2 km boundary).
+   moon labels' diameters between ``--sfd-range`` km (across the catalogue's 2 km boundary): over
+   all labels (cut at the small end wherever range or foreshortening puts a 1 km crater under the
+   size filter's 3 px semi-minor axis), and over the area of completeness (only the labels lying
+   where a crater of the range's smallest diameter would pass the size filter too, as crater counts
+   are made), and on nadir views from 40 km, complete everywhere.
 
     python benchmarks/bench_realism.py [--n 50] [--size 256] [--orbit-n 10] [--labels-n 10] [--real-dir DIR]
 
@@ -214,7 +218,7 @@ def label_counts(n: int, catalogues: dict[str, Path], sfd_range: tuple[float, fl
     camera = Camera.from_fov(1024, 1024, 60.0)
     config = MaskConfig()
     counts = {"legacy": [], "moon": [], "moon_in_catalogue": []}
-    diameters = []
+    diameters, local_floor = [], []
     a_by_id = dict(zip(craters.crater_id.tolist(), (craters.a_m + craters.b_m).tolist()))
     for i in range(len(poses)):
         r, R = poses.position_moon[i], poses.R_moon_from_cam[i]
@@ -229,12 +233,22 @@ def label_counts(n: int, catalogues: dict[str, Path], sfd_range: tuple[float, fl
         if missing.any():
             d[missing] = _background_diameters(moon, ids[missing])
         diameters.append(d)
+        # The smallest crater the size filter lets through where this one lies: b scales with D at a
+        # place (same range, emission and foreshortening), so D_floor = min_b_px * D / b_px.
+        local_floor.append(config.min_b_px * d / np.asarray(new.ellipses)[:, 3])
     d_km = np.concatenate(diameters) / 1000.0
+    floor_km = np.concatenate(local_floor) / 1000.0
     lo, hi = sfd_range
     slope, centres, cumulative = sfd_slope(d_km, lo, hi)
+    # Crater counting's area of completeness: only the labels lying where a crater of ``lo`` would be
+    # labelled too (its place resolves it), so the count is not cut by range at its small end.
+    resolved = floor_km <= lo
+    slope_area, _, cumulative_area = sfd_slope(d_km[resolved], lo, hi)
     return {"per_image": {k: float(np.mean(v)) for k, v in counts.items()}, "counts": counts,
             "sfd_slope": slope, "sfd_range_km": [lo, hi], "sfd_cumulative": cumulative.tolist(),
-            "sfd_diameters_km": centres.tolist()}
+            "sfd_diameters_km": centres.tolist(),
+            "sfd_slope_area_of_completeness": slope_area, "sfd_cumulative_area_of_completeness": cumulative_area.tolist(),
+            "labels_in_area_of_completeness": int(resolved.sum()), "labels": int(d_km.size)}
 
 
 def _background_diameters(world, crater_id: np.ndarray) -> np.ndarray:
@@ -361,7 +375,9 @@ def main() -> None:
         per = labels["per_image"]
         print(f"labels per 1024 px CRESENT+-like image ({args.labels_n} poses): legacy {per['legacy']:.0f}, moon "
               f"{per['moon']:.0f} ({per['moon_in_catalogue']:.0f} in the catalogue); SFD slope of the moon labels "
-              f"{labels['sfd_slope']:.2f} over {args.sfd_range[0]}-{args.sfd_range[1]} km")
+              f"{labels['sfd_slope']:.2f} over {args.sfd_range[0]}-{args.sfd_range[1]} km; in the area of completeness "
+              f"of {args.sfd_range[0]} km ({labels['labels_in_area_of_completeness']} of {labels['labels']} labels) "
+              f"{labels['sfd_slope_area_of_completeness']:.2f}, cumulative {labels['sfd_cumulative_area_of_completeness']}")
         complete = label_counts(args.labels_n, catalogue, tuple(args.sfd_range), **COMPLETE_POSES)
         result["labels_complete"] = {**complete, "poses": {k: list(v) if isinstance(v, tuple) else v
                                                            for k, v in COMPLETE_POSES.items()}}
