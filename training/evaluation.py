@@ -221,7 +221,7 @@ def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: 
     ids = pick_validation_ids(dataset, split, limit)
     sun = sun_in_images(dataset.poses)  # (ux, uy, solar angle deg) per image
     init_args = (str(checkpoint), str(dataset.root), device, threads,
-                 1 if detection_plan is None else int(getattr(detection_plan, "levels", 1)))
+                 1 if detection_plan is None else detection_plan.levels)
     runner = {"workers": workers, "executor": executor, "ray_address": ray_address}
     if detection_plan is None:
         records = _network_records(ids, init_args, runner, progress)

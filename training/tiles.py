@@ -471,9 +471,10 @@ def merge_pyramid_levels(per_level: list[tuple[np.ndarray, np.ndarray]], merge_i
     found, confidences = [], []
     for k, (ellipses, scores) in enumerate(per_level):
         lo, hi = pyramid_window(k, len(per_level), handoff_px)
-        a_level = np.asarray(ellipses, dtype=float).reshape(-1, 5)[:, 2] * scale / 2 ** k
+        ellipses = np.asarray(ellipses, dtype=float).reshape(-1, 5)
+        a_level = ellipses[:, 2] * scale / 2 ** k
         own = (a_level >= lo) & (a_level < hi)
-        found.append(np.asarray(ellipses, dtype=float).reshape(-1, 5)[own])
+        found.append(ellipses[own])
         confidences.append(np.asarray(scores, dtype=float)[own])
     ellipses, scores = np.concatenate(found), np.concatenate(confidences)
     if not len(scores):
