@@ -11,7 +11,8 @@ craters of its own size window, ``PYRAMID_HANDOFF_PX`` / 2 to ``PYRAMID_HANDOFF_
 level), and writes JSON.
 
     python benchmarks/bench_pyramid.py --dataset runs/moon_train_relief --split val \\
-        --checkpoint checkpoints/cda_cpu_moon.pt [--levels 4] [--limit N]
+        --checkpoint checkpoints/cda_cpu_moon.pt [--levels 4] [--limit N] \\
+        [--level-thresholds T0 T1 ...] [--handoff H [H ...]] [--sweep T ...]
 """
 
 from __future__ import annotations
@@ -80,7 +81,7 @@ def score_by_size(runs: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> dict
 
 
 def window_sweep(per_level: list[list[tuple[np.ndarray, np.ndarray, np.ndarray]]],
-                 thresholds: list[float]) -> list[dict]:
+                 thresholds: list[float], handoff_px: float = PYRAMID_HANDOFF_PX) -> list[dict]:
     """Each level's P / R / F1 inside its own size window, at each confidence threshold.
 
     Parameters
@@ -89,6 +90,8 @@ def window_sweep(per_level: list[list[tuple[np.ndarray, np.ndarray, np.ndarray]]
         Detections at the lowest threshold swept, and the image's ground truth; all in the image's pixels.
     thresholds : list of float
         Confidences to score at.
+    handoff_px : float
+        The pyramid's handoff size (:func:`training.tiles.pyramid_window`).
 
     Returns
     -------
@@ -98,7 +101,7 @@ def window_sweep(per_level: list[list[tuple[np.ndarray, np.ndarray, np.ndarray]]
     """
     levels, rows = len(per_level), []
     for k, runs in enumerate(per_level):
-        lo, hi = (v * 2 ** k for v in pyramid_window(k, levels))
+        lo, hi = (v * 2 ** k for v in pyramid_window(k, levels, handoff_px))
         windowed = []  # per image: the level's detections in its window (boxes, scores) and the labels there
         for ellipses, scores, truth in runs:
             own = (ellipses[:, 2] >= lo) & (ellipses[:, 2] < hi)
@@ -133,6 +136,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--level-thresholds", type=float, nargs="+", default=None,
                         help="One confidence threshold per level, finest first, for the levels and their merge "
                              "(default: the checkpoint's at every level).")
+    parser.add_argument("--handoff", type=float, nargs="+", default=[PYRAMID_HANDOFF_PX],
+                        help=f"Handoff size(s), px at a level (default {PYRAMID_HANDOFF_PX:.1f}); the first is "
+                             "the main table's, each one's merge is scored over all sizes.")
     args = parser.parse_args(argv)
     try:
         if not 1 <= args.levels <= 8:
@@ -158,6 +164,9 @@ def main(argv: list[str] | None = None) -> int:
         if len(per_level_t) != args.levels or not all(0 <= t <= 1 for t in per_level_t):
             raise InputError(f"--level-thresholds, {args.level_thresholds!r}: give {args.levels} thresholds in [0, 1], "
                              "one per level")
+        bad = [h for h in args.handoff if not 2 <= h <= 256]
+        if bad:
+            raise InputError(f"--handoff, {bad[0]!r}: must lie in [2, 256] px")
         detect_at = min(per_level_t + ([] if args.sweep is None else list(args.sweep)))
         bias = np.asarray(image_offsets(ckpt, None), dtype=float)
     except InputError as exc:
@@ -166,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
     started = time.perf_counter()
     per_level: list[list] = [[] for _ in range(args.levels)]
     swept: list[list] = [[] for _ in range(args.levels)]
-    merged, seconds = [], np.zeros(args.levels)
+    merged, seconds = {h: [] for h in args.handoff}, np.zeros(args.levels)
     for image_id, path in items:
         image = read_grey_image(path)
         truth = gt_ellipses[gt_ids == image_id]
@@ -179,18 +188,21 @@ def main(argv: list[str] | None = None) -> int:
             levels.append((ellipses[keep], scores[keep]))
             per_level[k].append((ellipses[keep], scores[keep], truth))
             swept[k].append((ellipses, scores, truth))
-        merged.append((*merge_pyramid_levels(levels), truth))
+        for handoff in args.handoff:
+            merged[handoff].append((*merge_pyramid_levels(levels, handoff_px=handoff), truth))
     result = {"checkpoint": str(args.checkpoint), "dataset": str(args.dataset), "split": args.split,
               "images": len(items), "threshold": threshold, "level_thresholds": per_level_t,
-              "handoff_px": PYRAMID_HANDOFF_PX,
+              "handoff_px": args.handoff[0],
               "levels": [{"scale": 1.0 / 2 ** k, "seconds_per_image": seconds[k] / len(items),
                           **score_by_size(per_level[k])} for k in range(args.levels)],
-              "pyramid": score_by_size(merged), "wall_s": time.perf_counter() - started}
+              "pyramid": score_by_size(merged[args.handoff[0]]), "wall_s": time.perf_counter() - started}
+    if len(args.handoff) > 1:
+        result["by_handoff"] = [{"handoff_px": h, **score_by_size(merged[h])} for h in args.handoff]
     if args.sweep is not None:
-        result["window_sweep"] = window_sweep(swept, sorted(args.sweep))
+        result["window_sweep"] = window_sweep(swept, sorted(args.sweep), args.handoff[0])
     shown = ", ".join(f"{t:.2f}" for t in per_level_t)
     print(f"{args.checkpoint} on {args.dataset} ({args.split}, {len(items)} images), thresholds by level {shown}; "
-          f"handoff {PYRAMID_HANDOFF_PX:.1f} px")
+          f"handoff {args.handoff[0]:.1f} px")
     head = " | ".join(f"1/{2 ** k}" for k in range(args.levels))
     print(f"| a px | labels | F1 at {head} | pyramid F1 (P / R) |\n|---|---|" + "---|" * args.levels + "---|")
     for b, row in enumerate(result["pyramid"]["by_size"]):
@@ -202,6 +214,15 @@ def main(argv: list[str] | None = None) -> int:
     pyr = result["pyramid"]
     print(f"| all | {pyr['labels']} | {cells} | {pyr['f1']:.3f} ({pyr['precision']:.3f} / {pyr['recall']:.3f}) |")
     print("seconds per image by level: " + ", ".join(f"{lv['seconds_per_image']:.2f}" for lv in result["levels"]))
+    if "by_handoff" in result:
+        bins = result["by_handoff"][0]["by_size"]
+        heads = " | ".join(f"{b['a_px'][0]:g}-{b['a_px'][1]:g}".replace("-inf", "+") for b in bins)
+        print(f"\nThe merge by handoff size: F1 (P / R) over all sizes, then F1 by size (a px)\n"
+              f"| handoff px | all | {heads} |\n|---|---|" + "---|" * len(bins))
+        for row in result["by_handoff"]:
+            cells = " | ".join(f"{b['f1']:.2f}" for b in row["by_size"])
+            print(f"| {row['handoff_px']:.1f} | {row['f1']:.3f} ({row['precision']:.3f} / {row['recall']:.3f}) | "
+                  f"{cells} |")
     if args.sweep is not None:
         print("\nEach level in its own size window (semi-major axis, px of the full image), F1 (precision) by threshold")
         heads = " | ".join(f"{t:.2f}" for t in sorted(args.sweep))

@@ -194,7 +194,8 @@ def score_nac(model, folder: Path, threshold: float, bias, args, overlay_dir: Pa
         image = read_grey_image(path)
         t0 = time.perf_counter()
         ellipses, scores = detect_pyramid(model, image, threshold, bias=bias, tile=args.tile, overlap=args.overlap,
-                                          scale=args.nac_scale, levels=args.nac_pyramid)
+                                          scale=args.nac_scale, levels=args.nac_pyramid,
+                                          level_thresholds=args.nac_level_thresholds)
         seconds.append(time.perf_counter() - t0)
         labels = read_nac_labels(path.with_suffix(".txt"))
         label_size = np.maximum(labels[:, 2] - labels[:, 0], labels[:, 3] - labels[:, 1])
@@ -248,7 +249,8 @@ def score_wac(model, folder: Path, threshold: float, bias, args, overlay_dir: Pa
         image = read_grey_image(image_path)
         t0 = time.perf_counter()
         ellipses, scores = detect_pyramid(model, image, threshold, bias=bias, tile=args.tile, overlap=args.overlap,
-                                          scale=args.wac_scale, levels=args.wac_pyramid)
+                                          scale=args.wac_scale, levels=args.wac_pyramid,
+                                          level_thresholds=args.wac_level_thresholds)
         seconds = time.perf_counter() - t0
         labels = read_wac_labels(label_path)
         found = found_wac(ellipses, labels)
@@ -283,6 +285,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--nac-pyramid", type=int, default=1,
                         help="Image-pyramid levels on the NAC images (training/tiles.py, detect_pyramid; 1: none).")
     parser.add_argument("--wac-pyramid", type=int, default=1, help="Image-pyramid levels on the WAC mosaics.")
+    parser.add_argument("--nac-level-thresholds", type=float, nargs="+", default=None,
+                        help="One threshold per NAC pyramid level, finest first (default: --threshold at every level).")
+    parser.add_argument("--wac-level-thresholds", type=float, nargs="+", default=None,
+                        help="One threshold per WAC pyramid level, finest first (default: --threshold at every level).")
     parser.add_argument("--sets", nargs="+", default=["nac", "wac"], choices=["nac", "wac"])
     parser.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "real.json")
     parser.add_argument("--overlay-dir", type=Path, default=None, help="Write one overlay picture per set here.")
@@ -294,10 +300,15 @@ def main(argv: list[str] | None = None) -> int:
         threshold = float(ckpt.get("threshold", 0.5)) if args.threshold is None else float(args.threshold)
         if not 0 <= threshold <= 1:
             raise InputError(f"--threshold, {threshold!r}: must lie in [0, 1]")
+        for flag, levels, given in (("--nac-level-thresholds", args.nac_pyramid, args.nac_level_thresholds),
+                                    ("--wac-level-thresholds", args.wac_pyramid, args.wac_level_thresholds)):
+            if given is not None and (len(given) != levels or not all(0 <= t <= 1 for t in given)):
+                raise InputError(f"{flag}, {given!r}: give {levels} thresholds in [0, 1], one per pyramid level")
         bias = np.asarray(image_offsets(ckpt, None), dtype=float)  # no Sun geometry for real mosaics
         result = {"checkpoint": str(args.checkpoint), "threshold": threshold,
                   "threshold_source": "given" if args.threshold is not None else "checkpoint",
-                  "training": args.label, "tile": args.tile, "overlap": args.overlap}
+                  "training": args.label, "tile": args.tile, "overlap": args.overlap,
+                  "nac_level_thresholds": args.nac_level_thresholds, "wac_level_thresholds": args.wac_level_thresholds}
         if "nac" in args.sets and (args.data / "nac_train").is_dir():
             result["nac_train"] = score_nac(model, args.data / "nac_train", threshold, bias, args, args.overlay_dir)
         if "wac" in args.sets and (args.data / "wac_polar").is_dir():
@@ -311,7 +322,9 @@ def main(argv: list[str] | None = None) -> int:
     if "nac_train" in result:
         r = result["nac_train"]
         print(f"\nLRO NAC (nac_train, {r['images']} images, labels >= 8 px, box IoU >= 0.5), scale {r['scale']:g}, "
-              f"pyramid levels {r['pyramid_levels']}")
+              f"pyramid levels {r['pyramid_levels']}" + ("" if args.nac_level_thresholds is None else
+                                                         ", thresholds by level " +
+                                                         " / ".join(f"{t:g}" for t in args.nac_level_thresholds)))
         print("| precision | recall | F1 | det/img | labels/img | s/image |\n|---|---|---|---|---|---|")
         print(f"| {r['precision']:.3f} | {r['recall']:.3f} | {r['f1']:.3f} | {r['detections_per_image']:.1f} | "
               f"{r['labels_per_image']:.1f} | {r['seconds_per_image']:.2f} |")
@@ -331,7 +344,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"| {lo:g}-{hi:g} | {' | '.join(cells)} |".replace("-1e+09", "+"))
     if "wac_polar" in result:
         levels = {r["pyramid_levels"] for r in result["wac_polar"].values()}.pop()
-        print(f"\nLROC WAC polar mosaics (Head et al. 2010 craters >= 20 km; recall only), pyramid levels {levels}")
+        print(f"\nLROC WAC polar mosaics (Head et al. 2010 craters >= 20 km; recall only), pyramid levels {levels}"
+              + ("" if args.wac_level_thresholds is None else
+                 ", thresholds by level " + " / ".join(f"{t:g}" for t in args.wac_level_thresholds)))
         print("| pole | labels | found | recall | detections | s |\n|---|---|---|---|---|---|")
         for pole, r in result["wac_polar"].items():
             print(f"| {pole} | {r['labels']} | {r['found']} | {r['recall']:.3f} | {r['detections']} | {r['seconds']:.1f} |")

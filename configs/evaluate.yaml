@@ -13,6 +13,8 @@ min_inliers: [3, 4, 5, 6, 7, 8, 9, 10]
 od_method: core-6          # the paper feeds STELLA-core-6 fixes to STELLA-OD
 detector_threshold: null   # null: the checkpoint's best-F1 threshold
 detector_pyramid: 1        # image-pyramid levels of the detections (stella detect --pyramid); 1: one level
+detector_level_thresholds: null  # one threshold per pyramid level, finest first (stella detect --level-thresholds)
+detector_handoff_px: null  # null: 11.3 px (stella detect --handoff)
 worst_images: 4
 world: moon                # --orbit-days renders: moon or legacy (docs/world.md; --set world=legacy with cda_cpu.pt)
 prior: fixed               # or sequential: priors predicted by STELLA-OD from the earlier fixes (--prior)

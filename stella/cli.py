@@ -32,8 +32,52 @@ from stella.io.spice import moon_fixed_frame_problem
 from stella.od import tables as od_tables  # a module, so that tests can stand in for run_od_files
 from stella.od.api import ODConfig
 
-#: The tiling defaults (training/tiles.py), repeated here so that --help does not import torch.
+#: The tiling defaults (training/tiles.py), repeated here so that --help does not import torch
+#: (tests/training/test_tiles.py checks that they agree).
 DEFAULT_TILE_PX, DEFAULT_OVERLAP_PX = 1024, 128
+PYRAMID_HANDOFF_PX = 8.0 * float(np.sqrt(2.0))
+
+
+def parse_level_thresholds(text: str | None, pyramid: int | None, threshold: float | None) -> tuple[float, ...]:
+    """``--level-thresholds``: comma-separated thresholds in [0, 1], one per pyramid level, finest first.
+
+    Parameters
+    ----------
+    text : str or None
+        The flag's value (None: not given).
+    pyramid : int or None
+        ``--pyramid`` (None: not given; the thresholds then set it).
+    threshold : float or None
+        ``--threshold``, which the thresholds' first value replaces (so not both).
+
+    Returns
+    -------
+    tuple of float
+        The thresholds (empty when ``text`` is None).
+
+    Raises
+    ------
+    stella.errors.InputError
+        For a value that is not a number in [0, 1], a count other than ``--pyramid``, or ``--threshold`` too.
+    """
+    if text is None:
+        return ()
+    values = []
+    for part in text.split(","):
+        try:
+            value = float(part)
+        except ValueError:
+            raise InputError(f"--level-thresholds, {text!r}: {part.strip()!r} is not a number") from None
+        if not (np.isfinite(value) and 0.0 <= value <= 1.0):
+            raise InputError(f"--level-thresholds, {text!r}: {part.strip()} must lie in [0, 1]")
+        values.append(value)
+    if pyramid is not None and len(values) != pyramid:
+        raise InputError(f"--level-thresholds, {text!r}: {len(values)} thresholds for --pyramid {pyramid} "
+                         "(give one per level)")
+    if threshold is not None:
+        raise InputError(f"--threshold, {threshold!r}: give it or --level-thresholds (whose first value is the "
+                         "finest level's threshold), not both")
+    return tuple(values)
 
 app = typer.Typer(help="Crater-based navigation: identify craters, estimate poses, determine the orbit, evaluate.",
                   no_args_is_help=True, add_completion=False)
@@ -108,6 +152,13 @@ def detect_command(
     pyramid: Optional[int] = typer.Option(None, "--pyramid", help="Image-pyramid levels: detect also at 1/2, 1/4, ... "
                                           "of --scale, each level keeping the craters of its own size window, so "
                                           "that craters wider than ~11 px semi-major axis are found (default 1)."),
+    level_thresholds: Optional[str] = typer.Option(None, "--level-thresholds", help="One confidence threshold per "
+                                                   "pyramid level, finest first, comma-separated (e.g. "
+                                                   "0.65,0.85,0.85,0.92; sets --pyramid to their number; the first "
+                                                   "replaces --threshold)."),
+    handoff: Optional[float] = typer.Option(None, "--handoff", help=f"Semi-major axis, px at a pyramid level, from "
+                                            f"which a crater is left to the next coarser level (default "
+                                            f"{PYRAMID_HANDOFF_PX:.1f})."),
     device: str = device_option(),
     workers: int = workers_option(),
     executor: str = executor_option(),
@@ -130,11 +181,15 @@ def detect_command(
     check_run_options(workers, executor, device)
     if threshold is not None and not 0.0 <= threshold <= 1.0:
         raise InputError(f"--threshold, {threshold!r}: must lie in [0, 1]")
+    per_level = parse_level_thresholds(level_thresholds, pyramid, threshold)
+    if per_level and pyramid is None:
+        pyramid = len(per_level)
     tiling = None
-    if images is not None or (tile, overlap, scale, pyramid) != (None, None, None, None):
+    if images is not None or (tile, overlap, scale, pyramid, handoff) != (None,) * 5:
         tiling = TileSettings(DEFAULT_TILE_PX if tile is None else tile,
                               DEFAULT_OVERLAP_PX if overlap is None else overlap, 1.0 if scale is None else scale,
-                              1 if pyramid is None else pyramid)
+                              1 if pyramid is None else pyramid, per_level,
+                              PYRAMID_HANDOFF_PX if handoff is None else handoff)
         if tiling.problem():
             raise InputError(tiling.problem())
     sun, size, notes = None, None, []  # notes: printed once every input has passed its checks

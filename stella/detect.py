@@ -247,7 +247,8 @@ def _detect_task(item: tuple[int, str, float, tuple]) -> tuple[int, np.ndarray, 
         started = time.perf_counter()
         ellipses, scores = detect_pyramid(_WORKER["model"], image, threshold, bias=np.asarray(offsets, dtype=float),
                                           tile=tiling.tile, overlap=tiling.overlap, scale=tiling.scale,
-                                          levels=tiling.levels, device=_WORKER["device"])
+                                          levels=tiling.levels, device=_WORKER["device"], handoff_px=tiling.handoff_px,
+                                          level_thresholds=tiling.thresholds or None)
         return int(image_id), ellipses, scores, time.perf_counter() - started
     image = load_image(path)
     started = time.perf_counter()
@@ -352,9 +353,7 @@ def detect_images(checkpoint: str | Path, items: Sequence[tuple[int, Path]], out
         for line in notes if warn is not None else ():
             warn(line)
         results = run_items(plan.tasks, _detect_task, init=_init_detector,
-                            init_args=(str(checkpoint), device, threads,
-                                       None if tiling is None else (tiling.tile, tiling.overlap, tiling.scale,
-                                                                     tiling.levels)),
+                            init_args=(str(checkpoint), device, threads, None if tiling is None else tiling.as_tuple()),
                             workers=workers, executor=executor,
                             ray_address=ray_address, chunk_size=CHUNK_IMAGES, chunk_dir=plan.chunk_dir, key=plan.key,
                             progress="detect" if progress else None, unit="image")
@@ -379,6 +378,7 @@ class DetectionPlan:
     chunk_dir: Path        # the part files, beside ``out``
     chunk_size: int = CHUNK_IMAGES  # images per part file
     levels: int = 1        # image-pyramid levels (training/tiles.py)
+    tiling: TileSettings | None = None  # the tiles and the pyramid, when set
 
 
 def _as_tuple(offsets: np.ndarray) -> tuple:
@@ -433,6 +433,11 @@ def plan_detection(checkpoint: str | Path, items: Sequence[tuple[int, Path]], ou
     if out.exists() and out.is_dir():
         raise InputError(f"{out}: is a folder; --out names the detections file")
     ckpt = load_checkpoint(checkpoint)
+    if tiling is not None and tiling.thresholds:
+        if threshold is not None and float(threshold) != float(tiling.thresholds[0]):
+            raise InputError(f"--threshold, {threshold!r}: give it or --level-thresholds (whose first value is the "
+                             "finest level's threshold), not both")
+        threshold = float(tiling.thresholds[0])
     if threshold is None:
         threshold = float(ckpt.get("threshold", 0.5))
     if not 0.0 <= threshold <= 1.0:
@@ -447,7 +452,8 @@ def plan_detection(checkpoint: str | Path, items: Sequence[tuple[int, Path]], ou
     if tiling is not None:
         key["tiling"] = tiling.key()
     return DetectionPlan(Path(checkpoint), ckpt, list(items), out, float(threshold), device, tasks, key,
-                         out.with_name(f".{out.name}.parts"), levels=1 if tiling is None else tiling.levels)
+                         out.with_name(f".{out.name}.parts"), levels=1 if tiling is None else tiling.levels,
+                         tiling=tiling)
 
 
 def write_detections(plan: DetectionPlan, results: Sequence[tuple[int, np.ndarray, np.ndarray, float]],
@@ -511,7 +517,8 @@ def evaluate_and_detect(checkpoint: str | Path, dataset_dir: str | Path, detecti
                         cda_out: str | Path | None = None, threshold: float | None = None, device: str = "cpu",
                         progress: bool = True, workers: int = 1, executor: str = "process",
                         ray_address: str | None = None, threads: int | None = 1, source: str | None = None,
-                        pyramid: int = 1) -> dict:
+                        pyramid: int = 1, level_thresholds: Sequence[float] | None = None,
+                        handoff_px: float | None = None) -> dict:
     """One network run per image of a dataset gives both its detections table and the detector's metrics.
 
     With ``pyramid`` > 1 the detections are those of an image pyramid (``stella detect --pyramid``):
@@ -549,6 +556,11 @@ def evaluate_and_detect(checkpoint: str | Path, dataset_dir: str | Path, detecti
         Recorded in the detections manifest.
     pyramid : int, default 1
         Image-pyramid levels of the detections (1: the network run alone); part of the resume key.
+    level_thresholds : Sequence of float, optional
+        With ``pyramid`` > 1: one confidence threshold per level, finest first (the first is the
+        metrics' threshold, in place of ``threshold``).
+    handoff_px : float, optional
+        With ``pyramid`` > 1: the pyramid's handoff size (None: ``training.tiles.PYRAMID_HANDOFF_PX``).
 
     Returns
     -------
@@ -561,7 +573,10 @@ def evaluate_and_detect(checkpoint: str | Path, dataset_dir: str | Path, detecti
     dataset = Dataset(dataset_dir)
     dataset.require("annotations.json")
     ids = dataset.split_ids("all")
-    tiling = None if pyramid == 1 else TileSettings(levels=int(pyramid))  # the pyramid alone: renders fit a tile
+    tiling = None
+    if pyramid != 1 or level_thresholds:  # the pyramid alone: renders fit a tile
+        tiling = TileSettings(levels=int(pyramid), thresholds=tuple(float(t) for t in level_thresholds or ()),
+                              **({} if handoff_px is None else {"handoff_px": float(handoff_px)}))
     if tiling is not None and tiling.problem():
         raise InputError(tiling.problem())
     plan = plan_detection(checkpoint, dataset_images(dataset, ids), detections_out, threshold, device,

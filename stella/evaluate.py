@@ -97,6 +97,13 @@ class EvaluateConfig:
     #: Image-pyramid levels of the detections (``stella detect --pyramid``; 1: the image as it is).
     #: The detector's metrics in the report stay those of its finest level.
     detector_pyramid: int = bounded(1, ge=1, le=8)
+    #: One confidence threshold per pyramid level, finest first (``stella detect --level-thresholds``;
+    #: null: ``detector_threshold`` at every level). The first is the finest level's, and so the
+    #: detector metrics'; it replaces ``detector_threshold``, which must then be null.
+    detector_level_thresholds: tuple[float, ...] | None = bounded(None, ge=0, le=1)
+    #: Semi-major axis (px at a level) from which the pyramid leaves a crater to the next coarser
+    #: level (``stella detect --handoff``; null: ``training.tiles.PYRAMID_HANDOFF_PX``, 11.3 px).
+    detector_handoff_px: float | None = bounded(None, ge=2, le=256)
     locate: LocateConfig = field(default_factory=LocateConfig)
     od: ODConfig = field(default_factory=ODConfig)
     #: STELLA-OD: ``auto`` runs it on orbit datasets only (random poses have no orbit to fit).
@@ -129,6 +136,14 @@ class EvaluateConfig:
         if self.od_method not in valid:
             raise ConfigError(f"field 'od_method', value {self.od_method!r}: must be one of "
                               f"{', '.join(sorted(valid))}")
+        levels = self.detector_level_thresholds
+        if levels is not None:
+            if len(levels) != self.detector_pyramid:
+                raise ConfigError(f"field 'detector_level_thresholds', value {list(levels)}: needs one threshold per "
+                                  f"pyramid level (detector_pyramid: {self.detector_pyramid})")
+            if self.detector_threshold is not None:
+                raise ConfigError(f"field 'detector_threshold', value {self.detector_threshold!r}: must be null "
+                                  "with detector_level_thresholds (whose first value is the finest level's)")
 
 
 def load_evaluate_config(path: str | Path | None, overrides: Sequence[str] = ()) -> EvaluateConfig:
@@ -675,7 +690,10 @@ def _checkpoint_detect_stage(state: _RunState) -> None:
     key = stage_key({"detector": "checkpoint", "threshold": config.detector_threshold, "device": state.device,
                      "ellipse_fit": ELLIPSE_FIT, "min_semi_minor_px": MIN_SEMI_MINOR_PX,
                      "images": images_key(items, dataset_image_size(dataset)),
-                     **({"pyramid": config.detector_pyramid} if config.detector_pyramid > 1 else {})},
+                     **({"pyramid": config.detector_pyramid} if config.detector_pyramid > 1 else {}),
+                     **({"level_thresholds": list(config.detector_level_thresholds)}
+                        if config.detector_level_thresholds is not None else {}),
+                     **({"handoff_px": config.detector_handoff_px} if config.detector_handoff_px is not None else {})},
                     {"checkpoint": checkpoint, "annotations": annotations, "poses": state.poses_path,
                      "camera": state.camera_path})
 
@@ -687,7 +705,9 @@ def _checkpoint_detect_stage(state: _RunState) -> None:
                                      threshold=config.detector_threshold, device=state.device,
                                      progress=state.progress, workers=state.workers, executor=state.executor,
                                      ray_address=state.ray_address, source=str(dataset.root),
-                                     pyramid=config.detector_pyramid)
+                                     pyramid=config.detector_pyramid,
+                                     level_thresholds=config.detector_level_thresholds,
+                                     handoff_px=config.detector_handoff_px)
         found = report["detect"]
         if found["detections"] == 0:
             raise InputError(f"{checkpoint}: the detector found no crater in {found['images']} images of "

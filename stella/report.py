@@ -881,6 +881,9 @@ def write_report(run_dir: Path, dataset: Dataset, detector: str, config, catalog
         if levels > 1:
             note += (f" Navigation used the detections of a {levels}-level image pyramid; these metrics are of its "
                      f"finest level.")
+            per_level = getattr(config, "detector_level_thresholds", None)
+            if per_level:
+                note += " Thresholds by level, finest first: " + " / ".join(f"{t:.2f}" for t in per_level) + "."
         sections.append(("Crater detection (the paper's Table 3)", markdown_table(CDA_HEADER, rows) + "\n\n" + note,
                          html_table(CDA_HEADER, rows) + f"<p>{inline_markdown_to_html(note)}</p>"))
     rows = pose_table_rows(metrics)

@@ -86,7 +86,15 @@ def test_bad_tile_settings_are_one_line_each(smoke_images, tmp_path, capsys):
     for flags, fragment in ((["--tile", "8"], "--tile, 8: must lie in [64, 8192] px"),
                             (["--tile", "256", "--overlap", "256"], "--overlap, 256: must lie in [0, --tile) px"),
                             (["--scale", "0"], "--scale, 0.0: must lie in [1/64, 16]"),
-                            (["--pyramid", "9"], "--pyramid, 9: must be a whole number of levels in [1, 8]")):
+                            (["--pyramid", "9"], "--pyramid, 9: must be a whole number of levels in [1, 8]"),
+                            (["--level-thresholds", "0.6,x"], "--level-thresholds, '0.6,x': 'x' is not a number"),
+                            (["--level-thresholds", "0.6,1.5"], "--level-thresholds, '0.6,1.5': 1.5 must lie in [0, 1]"),
+                            (["--level-thresholds", "0.6,0.8", "--pyramid", "3"],
+                             "--level-thresholds, '0.6,0.8': 2 thresholds for --pyramid 3 (give one per level)"),
+                            (["--level-thresholds", "0.6,0.8", "--threshold", "0.5"],
+                             "--threshold, 0.5: give it or --level-thresholds (whose first value is the finest "
+                             "level's threshold), not both"),
+                            (["--pyramid", "2", "--handoff", "1"], "--handoff, 1.0: must lie in [2, 256] px")):
         with pytest.raises(SystemExit) as info:
             run_app(stella_app, ["detect", "--checkpoint", str(CHECKPOINT), "--images", str(items[0][1].parent),
                                  "--out", str(tmp_path / "x.parquet"), "--no-progress", *flags])
@@ -136,3 +144,44 @@ def test_stella_evaluate_s_pyramid_detections_are_stella_detect_s(smoke_images, 
     assert both["table3"] == single["table3"]
     with pytest.raises(Exception, match="--pyramid, 9"):
         evaluate_and_detect(CHECKPOINT, root / "data", tmp_path / "x.parquet", progress=False, pyramid=9)
+
+
+def test_level_thresholds_hold_each_level_to_its_own_and_evaluate_writes_what_detect_writes(smoke_images, tmp_path):
+    # The finest level at the checkpoint's threshold, the half-scale level at a far stricter one: every
+    # crater the merge keeps from the half-scale window passes the strict threshold, the finest
+    # level's craters are untouched, and `stella evaluate`'s detections equal `stella detect`'s.
+    from stella.detect import evaluate_and_detect
+    from training.checkpoint import load_checkpoint
+    from training.inference import sun_in_images
+    from training.tiles import PYRAMID_HANDOFF_PX
+
+    root, items = smoke_images
+    sun = sun_in_images(Dataset(root / "data").poses)
+    t0 = float(load_checkpoint(CHECKPOINT)["threshold"])
+    strict = 0.965  # between the scores of the few half-scale craters of these renders
+    detect_images(CHECKPOINT, items, tmp_path / "one.parquet", progress=False, tiling=TileSettings(levels=2), sun=sun)
+    detect_images(CHECKPOINT, items, tmp_path / "two.parquet", progress=False, sun=sun,
+                  tiling=TileSettings(levels=2, thresholds=(t0, strict)))
+    manifest = json.loads((tmp_path / "two.manifest.json").read_text())
+    assert manifest["config"]["tiling"] == [1024, 128, 1.0, 2, {"level_thresholds": [t0, strict]}]
+    same, per_level = _table(tmp_path / "one.parquet"), _table(tmp_path / "two.parquet")
+    large_same = same["a_px"] >= PYRAMID_HANDOFF_PX
+    large = per_level["a_px"] >= PYRAMID_HANDOFF_PX
+    assert (same["score"][large_same] < strict).sum() > 0  # the strict threshold has craters to drop
+    assert np.all(per_level["score"][large] >= strict) and large.sum() < large_same.sum()
+    # Below the handoff: finest-level craters only (each one of the one-level run's), and every one that
+    # the same-threshold pyramid kept is kept (fewer strict coarse craters suppress fewer of them).
+    detect_images(CHECKPOINT, items, tmp_path / "single.parquet", progress=False, tiling=TileSettings(), sun=sun)
+    single = _table(tmp_path / "single.parquet")
+    columns = ("image_id", "x_px", "y_px", "a_px")
+    small = np.column_stack([per_level[k][~large] for k in columns])
+    small_same = np.column_stack([same[k][~large_same] for k in columns])
+    small_single = np.column_stack([single[k][single["a_px"] < PYRAMID_HANDOFF_PX] for k in columns])
+    assert np.all(np.abs(small[:, None, :] - small_single[None, :, :]).max(axis=2).min(axis=1) < 1e-9)
+    assert np.all(np.abs(small_same[:, None, :] - small[None, :, :]).max(axis=2).min(axis=1) < 1e-9)
+    both = evaluate_and_detect(CHECKPOINT, root / "data", tmp_path / "both.parquet", progress=False, pyramid=2,
+                               level_thresholds=(t0, strict))
+    written = _table(tmp_path / "both.parquet")
+    for column in ("image_id", "x_px", "y_px", "a_px", "b_px", "theta_rad", "score"):
+        np.testing.assert_allclose(written[column], per_level[column], rtol=0, atol=1e-9, err_msg=column)
+    assert both["detect"]["threshold"] == t0

@@ -97,3 +97,23 @@ def test_the_detections_image_pyramid_is_a_bounded_whole_number_of_levels():
     for bad, problem in ((0, "must be >= 1"), (9, "must be <= 8"), (2.5, "is not an integer")):
         with pytest.raises(ConfigError, match=f"field 'detector_pyramid', value {bad}: {problem}"):
             from_mapping(ev.EvaluateConfig, {"detector_pyramid": bad})
+
+
+def test_level_thresholds_are_one_per_pyramid_level_and_replace_the_threshold():
+    from stella.config import ConfigError, from_mapping
+
+    config = from_mapping(ev.EvaluateConfig, {"detector_pyramid": 3, "detector_level_thresholds": [0.6, 0.8, 0.9],
+                                              "detector_handoff_px": 16})
+    assert config.detector_level_thresholds == (0.6, 0.8, 0.9) and config.detector_handoff_px == 16.0
+    assert ev.EvaluateConfig().detector_level_thresholds is None and ev.EvaluateConfig().detector_handoff_px is None
+    for mapping, message in (
+            ({"detector_pyramid": 2, "detector_level_thresholds": [0.6, 0.8, 0.9]},
+             r"field 'detector_level_thresholds', value \[0.6, 0.8, 0.9\]: needs one threshold per pyramid level "
+             r"\(detector_pyramid: 2\)"),
+            ({"detector_pyramid": 2, "detector_level_thresholds": [0.6, 1.2]},
+             r"field 'detector_level_thresholds\[1\]', value 1.2: must be <= 1"),
+            ({"detector_pyramid": 2, "detector_level_thresholds": [0.6, 0.8], "detector_threshold": 0.5},
+             "field 'detector_threshold', value 0.5: must be null with detector_level_thresholds"),
+            ({"detector_pyramid": 2, "detector_handoff_px": 1}, "field 'detector_handoff_px', value 1.0: must be >= 2")):
+        with pytest.raises(ConfigError, match=message):
+            from_mapping(ev.EvaluateConfig, mapping)

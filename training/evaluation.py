@@ -44,7 +44,7 @@ from training.checkpoint import (
 from training.data import annotations_by_image, ground_truth_rles, load_image, read_grey_image, shown_annotations
 from training.engine import SweepAccumulator, match_image
 from training.inference import predict, predicted_ellipse, prediction_to_ellipses, sun_in_images
-from training.tiles import detect_coarser_levels, merge_pyramid_levels
+from training.tiles import TileSettings, detect_coarser_levels, merge_pyramid_levels
 from training.train import pick_validation_ids
 
 #: The paper's Table 3 (STELLA paper, section 5.2).
@@ -82,9 +82,11 @@ def _prf(tp: int, pred: int, gt: int) -> tuple[float, float, float]:
 _WORKER: dict = {}
 
 
-def _init_evaluator(checkpoint: str, dataset_dir: str, device: str, threads: int | None, levels: int = 1) -> None:
-    """Runner ``init``: the detector and the dataset's annotations, once per worker (``levels``: of
-    the image pyramid the detections of a ``detection_plan`` come from)."""
+def _init_evaluator(checkpoint: str, dataset_dir: str, device: str, threads: int | None,
+                    tiling: tuple | None = None) -> None:
+    """Runner ``init``: the detector and the dataset's annotations, once per worker (``tiling``: the
+    image pyramid the detections of a ``detection_plan`` come from, a
+    :class:`training.tiles.TileSettings` as a tuple)."""
 
     if threads is not None:
         torch.set_num_threads(int(threads))
@@ -92,7 +94,8 @@ def _init_evaluator(checkpoint: str, dataset_dir: str, device: str, threads: int
     model, ckpt = load_detector(checkpoint, device=device)
     data = checkpoint_config(ckpt, checkpoint).data  # scored on the labels its training kept
     _WORKER.update(model=model, device=device, dataset=dataset, annotations=annotations_by_image(dataset),
-                   label_filter=(data.min_label_contrast, data.label_contrast_below_px), levels=int(levels))
+                   label_filter=(data.min_label_contrast, data.label_contrast_below_px),
+                   tiling=None if tiling is None else TileSettings(*tiling))
 
 
 def _evaluate_image(image_id: int) -> dict:
@@ -112,12 +115,13 @@ def _evaluate_and_detect_image(task: tuple[int, str, float, tuple]) -> tuple[dic
     bias = np.asarray(offsets, dtype=float)
     ellipses, scores = prediction_to_ellipses(prediction.above(threshold), bias)
     seconds = record["seconds"]
-    if _WORKER["levels"] > 1:
+    tiling = _WORKER["tiling"]
+    if tiling is not None and tiling.levels > 1:
         t0 = time.perf_counter()
         # read as stella detect reads it (resampled in its own type), so both give the same craters
-        coarser = detect_coarser_levels(_WORKER["model"], read_grey_image(path), threshold, levels=_WORKER["levels"],
-                                        bias=bias, device=_WORKER["device"])
-        ellipses, scores = merge_pyramid_levels([(ellipses, scores), *coarser])
+        coarser = detect_coarser_levels(_WORKER["model"], read_grey_image(path), threshold, levels=tiling.levels,
+                                        bias=bias, device=_WORKER["device"], level_thresholds=tiling.thresholds or None)
+        ellipses, scores = merge_pyramid_levels([(ellipses, scores), *coarser], handoff_px=tiling.handoff_px)
         seconds += time.perf_counter() - t0
     return record, (int(image_id), ellipses, scores, seconds)
 
@@ -221,7 +225,7 @@ def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: 
     ids = pick_validation_ids(dataset, split, limit)
     sun = sun_in_images(dataset.poses)  # (ux, uy, solar angle deg) per image
     init_args = (str(checkpoint), str(dataset.root), device, threads,
-                 1 if detection_plan is None else detection_plan.levels)
+                 None if detection_plan is None or detection_plan.tiling is None else detection_plan.tiling.as_tuple())
     runner = {"workers": workers, "executor": executor, "ray_address": ray_address}
     if detection_plan is None:
         records = _network_records(ids, init_args, runner, progress)

@@ -22,12 +22,15 @@ An image pyramid (:func:`detect_pyramid`, ``levels > 1``) runs the same at ``sca
 pixels and hardly at all beyond a few tens (``benchmarks/bench_pyramid.py``), so each level keeps
 only the craters of its own size window, from :data:`PYRAMID_HANDOFF_PX` / 2 to
 :data:`PYRAMID_HANDOFF_PX` px at that level (the finest level everything below, the coarsest
-everything above), and the levels are merged as the tiles are.
+everything above), and the levels are merged as the tiles are. Each level can have its own
+confidence threshold (``level_thresholds``): the coarser levels' detections are less precise at
+one threshold (``bench_pyramid.py --sweep``), so navigation may want them stricter.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -61,6 +64,10 @@ class TileSettings:
     scale: float = 1.0
     #: Levels of the image pyramid (1: the image at ``scale`` only; :func:`detect_pyramid`).
     levels: int = 1
+    #: One confidence threshold per pyramid level, finest first (empty: the run's threshold at every level).
+    thresholds: tuple[float, ...] = ()
+    #: Semi-major axis (px at a level) from which a crater is left to the next coarser level.
+    handoff_px: float = PYRAMID_HANDOFF_PX
 
     def problem(self) -> str | None:
         """What is wrong with these settings, as ``flag, value: problem`` (None when they are valid).
@@ -78,11 +85,30 @@ class TileSettings:
             return f"--scale, {self.scale!r}: must lie in [1/64, 16]"
         if not (isinstance(self.levels, int) and 1 <= self.levels <= 8):
             return f"--pyramid, {self.levels!r}: must be a whole number of levels in [1, 8]"
+        if self.thresholds and len(self.thresholds) != self.levels:
+            return (f"--level-thresholds, {','.join(f'{t:g}' for t in self.thresholds)}: give one threshold per "
+                    f"pyramid level ({self.levels})")
+        bad = [t for t in self.thresholds if not (np.isfinite(t) and 0.0 <= t <= 1.0)]
+        if bad:
+            return f"--level-thresholds, {bad[0]!r}: each threshold must lie in [0, 1]"
+        if not (np.isfinite(self.handoff_px) and 2.0 <= self.handoff_px <= 256.0):
+            return f"--handoff, {self.handoff_px!r}: must lie in [2, 256] px"
         return None
 
+    def as_tuple(self) -> tuple:
+        """These settings as plain values, for worker processes (``TileSettings(*settings.as_tuple())``)."""
+        return (self.tile, self.overlap, self.scale, self.levels, tuple(float(t) for t in self.thresholds),
+                float(self.handoff_px))
+
     def key(self) -> list:
-        """What names these settings in resume keys: ``[tile, overlap, scale]`` and the levels when > 1."""
-        return [self.tile, self.overlap, self.scale] + ([self.levels] if self.levels > 1 else [])
+        """What names these settings in resume keys: ``[tile, overlap, scale]``, the levels when > 1,
+        then the level thresholds and the handoff size when they are set."""
+        key = [self.tile, self.overlap, self.scale] + ([self.levels] if self.levels > 1 else [])
+        if self.thresholds:
+            key.append({"level_thresholds": [float(t) for t in self.thresholds]})
+        if self.handoff_px != PYRAMID_HANDOFF_PX:
+            key.append({"handoff_px": float(self.handoff_px)})
+        return key
 
 
 @dataclass(frozen=True)
@@ -352,7 +378,8 @@ def pyramid_window(level: int, levels: int, handoff_px: float = PYRAMID_HANDOFF_
 def detect_pyramid(model: torch.nn.Module, image: np.ndarray, threshold: float, *, levels: int = 1,
                    bias: np.ndarray | None = None, tile: int = DEFAULT_TILE_PX, overlap: int = DEFAULT_OVERLAP_PX,
                    scale: float = 1.0, device: str | torch.device = "cpu", merge_iou: float = MERGE_IOU,
-                   handoff_px: float = PYRAMID_HANDOFF_PX) -> tuple[np.ndarray, np.ndarray]:
+                   handoff_px: float = PYRAMID_HANDOFF_PX,
+                   level_thresholds: Sequence[float] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Detect craters at ``levels`` scales, each keeping its own size window, merged (module docstring).
 
     Level ``k`` is :func:`detect_in_tiles` at ``scale / 2**k``; it keeps the detections whose
@@ -382,6 +409,8 @@ def detect_pyramid(model: torch.nn.Module, image: np.ndarray, threshold: float, 
         Levels in all (1: :func:`detect_in_tiles` alone).
     handoff_px : float
         Semi-major axis (px at a level) from which a crater is left to the next level.
+    level_thresholds : Sequence of float, optional
+        One confidence threshold per level, finest first, in place of ``threshold`` (``levels`` of them).
 
     Returns
     -------
@@ -390,13 +419,44 @@ def detect_pyramid(model: torch.nn.Module, image: np.ndarray, threshold: float, 
     scores : numpy.ndarray of shape (N,)
         Their confidences.
     """
-    finest = detect_in_tiles(model, image, threshold, bias=bias, tile=tile, overlap=overlap, scale=scale,
+    thresholds = per_level_thresholds(threshold, levels, level_thresholds)
+    finest = detect_in_tiles(model, image, thresholds[0], bias=bias, tile=tile, overlap=overlap, scale=scale,
                              device=device, merge_iou=merge_iou)
     if levels <= 1:
         return finest
     coarser = detect_coarser_levels(model, image, threshold, levels=levels, bias=bias, tile=tile, overlap=overlap,
-                                    scale=scale, device=device, merge_iou=merge_iou)
+                                    scale=scale, device=device, merge_iou=merge_iou, level_thresholds=thresholds)
     return merge_pyramid_levels([finest, *coarser], merge_iou, handoff_px, scale)
+
+
+def per_level_thresholds(threshold: float, levels: int, level_thresholds: Sequence[float] | None = None) -> list[float]:
+    """The confidence threshold of each pyramid level, finest first.
+
+    Parameters
+    ----------
+    threshold : float
+        The run's threshold: every level's when ``level_thresholds`` is not given.
+    levels : int
+        Levels in all.
+    level_thresholds : Sequence of float, optional
+        One threshold per level.
+
+    Returns
+    -------
+    list of float
+        ``max(levels, 1)`` thresholds.
+
+    Raises
+    ------
+    ValueError
+        When ``level_thresholds`` does not hold one threshold per level.
+    """
+    levels = max(1, int(levels))
+    if level_thresholds is None or len(level_thresholds) == 0:
+        return [float(threshold)] * levels
+    if len(level_thresholds) != levels:
+        raise ValueError(f"level_thresholds: {len(level_thresholds)} given for {levels} pyramid levels")
+    return [float(t) for t in level_thresholds]
 
 
 def pyramid_levels_run(height: int, width: int, scale: float, levels: int) -> list[int]:
@@ -423,7 +483,8 @@ def pyramid_levels_run(height: int, width: int, scale: float, levels: int) -> li
 def detect_coarser_levels(model: torch.nn.Module, image: np.ndarray, threshold: float, *, levels: int,
                           bias: np.ndarray | None = None, tile: int = DEFAULT_TILE_PX,
                           overlap: int = DEFAULT_OVERLAP_PX, scale: float = 1.0, device: str | torch.device = "cpu",
-                          merge_iou: float = MERGE_IOU) -> list[tuple[np.ndarray, np.ndarray]]:
+                          merge_iou: float = MERGE_IOU,
+                          level_thresholds: Sequence[float] | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
     """Levels 1, 2, ... of the pyramid (:func:`detect_in_tiles` at ``scale / 2**k``), for a caller that
     has level 0 already (``stella evaluate`` has it from the network run its metrics come from).
 
@@ -433,6 +494,8 @@ def detect_coarser_levels(model: torch.nn.Module, image: np.ndarray, threshold: 
         The same settings as the pyramid's finest level was run with.
     levels : int
         Levels in all, level 0 included (:func:`pyramid_levels_run` says which are run).
+    level_thresholds : Sequence of float, optional
+        One confidence threshold per level, level 0 included (as :func:`detect_pyramid`).
 
     Returns
     -------
@@ -441,7 +504,8 @@ def detect_coarser_levels(model: torch.nn.Module, image: np.ndarray, threshold: 
         :func:`merge_pyramid_levels` after level 0.
     """
     height, width = image.shape[:2]
-    return [detect_in_tiles(model, image, threshold, bias=bias, tile=tile, overlap=overlap, scale=scale / 2 ** k,
+    thresholds = per_level_thresholds(threshold, levels, level_thresholds)
+    return [detect_in_tiles(model, image, thresholds[k], bias=bias, tile=tile, overlap=overlap, scale=scale / 2 ** k,
                             device=device, merge_iou=merge_iou)
             for k in pyramid_levels_run(height, width, scale, levels)[1:]]
 

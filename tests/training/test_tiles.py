@@ -116,6 +116,61 @@ def test_pyramid_windows_split_the_sizes_between_levels():
     assert bounds == [(0.0, h), (h, 2 * h), (2 * h, np.inf)]
     assert TileSettings(levels=0).problem() == "--pyramid, 0: must be a whole number of levels in [1, 8]"
     assert TileSettings().key() == [1024, 128, 1.0] and TileSettings(levels=3).key() == [1024, 128, 1.0, 3]
+    assert TileSettings(levels=2, thresholds=(0.6, 0.9), handoff_px=16.0).key() == [
+        1024, 128, 1.0, 2, {"level_thresholds": [0.6, 0.9]}, {"handoff_px": 16.0}]
+    assert TileSettings(levels=2, thresholds=(0.6,)).problem() == (
+        "--level-thresholds, 0.6: give one threshold per pyramid level (2)")
+    assert TileSettings(levels=2, thresholds=(0.6, 1.1)).problem() == "--level-thresholds, 1.1: each threshold must lie in [0, 1]"
+    settings = TileSettings(levels=2, thresholds=(0.6, 0.9), handoff_px=16.0)
+    assert TileSettings(*settings.as_tuple()) == settings
+
+
+def test_the_command_lines_tiling_defaults_are_the_modules():
+    import stella.cli as cli
+
+    assert (cli.DEFAULT_TILE_PX, cli.DEFAULT_OVERLAP_PX) == (tiles.DEFAULT_TILE_PX, tiles.DEFAULT_OVERLAP_PX)
+    assert cli.PYRAMID_HANDOFF_PX == pytest.approx(PYRAMID_HANDOFF_PX, rel=1e-15)
+
+
+def test_each_pyramid_level_keeps_its_craters_at_its_own_threshold(monkeypatch):
+    """A stand-in detector that sees every crater at a score of its own, above the threshold it is asked for."""
+    rng = np.random.default_rng(5)
+    accepted: list[list[float]] = []
+    while len(accepted) < 80:
+        x, y, a = rng.uniform(0, 512), rng.uniform(0, 512), float(np.exp(rng.uniform(np.log(3), np.log(40))))
+        if all(np.hypot(x - c[0], y - c[1]) > 1.2 * (a + c[2]) for c in accepted):
+            accepted.append([x, y, a, 0.9 * a, 0.0])
+    craters = np.array(accepted)
+    score = rng.uniform(0.5, 1.0, len(craters))
+    image = np.zeros((512, 512), dtype=np.uint8)
+    asked = []
+
+    def fake_predict(model, pieces, device="cpu", min_score=None):
+        asked.append((pieces[0].shape[0] / 512, min_score))
+        return [_Seen(craters, None)]
+
+    def fake_ellipses(prediction, bias=None):
+        s, min_score = asked[-1]
+        e = prediction.craters.copy()
+        e[:, :2] = (e[:, :2] + 0.5) * s - 0.5
+        e[:, 2:4] *= s
+        seen = score >= min_score
+        order = np.argsort(-score[seen], kind="stable")
+        return e[seen][order], score[seen][order]
+
+    monkeypatch.setattr(tiles, "predict", fake_predict)
+    monkeypatch.setattr(tiles, "prediction_to_ellipses", fake_ellipses)
+    thresholds = (0.55, 0.8, 0.9)
+    found, scores = tiles.detect_pyramid(None, image, 0.1, levels=3, level_thresholds=thresholds, handoff_px=8.0)
+    assert asked[-3:] == [(1.0, 0.55), (0.5, 0.8), (0.25, 0.9)]
+    # The level that owns a crater (by its size at that level, handoff 8 px) applies its own threshold.
+    level = np.where(craters[:, 2] < 8.0, 0, np.where(craters[:, 2] < 16.0, 1, 2))
+    kept = score >= np.asarray(thresholds)[level]
+    assert 0 < kept.sum() < len(craters) and (level == 2).sum() > 5
+    assert len(found) == kept.sum()
+    np.testing.assert_allclose(np.sort(scores), np.sort(score[kept]), rtol=0, atol=0)
+    with pytest.raises(ValueError, match="level_thresholds: 2 given for 3 pyramid levels"):
+        tiles.detect_pyramid(None, image, 0.5, levels=3, level_thresholds=(0.5, 0.6))
 
 
 def test_a_pyramid_finds_craters_far_larger_than_the_detector_sees_once_each(monkeypatch):
