@@ -8,7 +8,9 @@ than ``--tolerance`` of the label's. Printed per semi-major-axis bin: detections
 share that are labelled craters, the share that are catalogue craters, and the median and 90th
 percentile of the centre error (px) and of ``a / a_label - 1`` of the matched ones; JSON beside.
 A detection may pair with a crater another detection pairs with too (no one-to-one step): this
-says how a detector's craters of each size look, not its precision.
+says how a detector's craters of each size look, not its precision. Last, per run, how its
+``core`` poses ended (``RUN/estimates.parquet``: images posed, each failure status) and which
+images it poses that the first run does not (gained) and the reverse (lost).
 
     python benchmarks/bench_detections_by_size.py --dataset runs/week_s4/dataset \\
         --run runs/week_s4 --run runs/week_pyr4 [--out benchmarks/results/detections_by_size_week.json]
@@ -85,6 +87,20 @@ def by_size(rows: np.ndarray, n_images: int) -> list[dict]:
     return out
 
 
+def core_outcomes(runs: list[Path]) -> list[dict]:
+    """Per run: its ``core`` rows' status counts, and the images posed against the first run's."""
+    posed_by_run, out = [], []
+    for run in runs:
+        rows = _columns(run / "estimates.parquet", ("image_id", "method", "status"))
+        core = rows["method"] == "core"
+        statuses, counts = np.unique(rows["status"][core].astype(str), return_counts=True)
+        posed_by_run.append(set(rows["image_id"][core & (rows["status"] == "ok")].tolist()))
+        out.append({"run": str(run), "images": int(core.sum()), "status": dict(zip(statuses.tolist(), counts.tolist())),
+                    "posed": len(posed_by_run[-1]), "lost": len(posed_by_run[0] - posed_by_run[-1]),
+                    "gained": len(posed_by_run[-1] - posed_by_run[0])})
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dataset", type=Path, required=True, help="the dataset folder of the runs")
@@ -109,6 +125,11 @@ def main() -> None:
                       f"             {e['a_rel_error_median']:+.3f} / {e['a_rel_error_abs_p90']:.3f}"
                       if "centre_error_px_median" in e else "")
             print(f"  {lo:5.1f}-{hi:<7.1f} {e['per_image']:9.2f}  {e['labelled']:8.2f}  {e['catalogue']:9.2f}  {errors}")
+    result["core_outcomes"] = core_outcomes(args.run)
+    print(f"\ncore poses, against {args.run[0]}\n  run  posed  lost  gained  statuses")
+    for row in result["core_outcomes"]:
+        statuses = ", ".join(f"{k} {v}" for k, v in sorted(row["status"].items()))
+        print(f"  {row['run']}  {row['posed']}/{row['images']}  {row['lost']}  {row['gained']}  {statuses}")
     atomic_write_json(args.out, result)
     print(f"wrote {args.out}")
 

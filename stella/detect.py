@@ -40,7 +40,7 @@ from training.inference import (  # noqa: F401 (MIN_SEMI_MINOR_PX and sun_in_ima
     prediction_to_ellipses,
     sun_in_images,
 )
-from training.tiles import TileSettings, detect_pyramid
+from training.tiles import PYRAMID_HANDOFF_PX, TileSettings, detect_pyramid
 
 DETECTION_COLUMNS = ("image_id", "x_px", "y_px", "a_px", "b_px", "theta_rad", "score")
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".jpg", ".jpeg")
@@ -377,8 +377,12 @@ class DetectionPlan:
     key: dict              # resume key of the part files
     chunk_dir: Path        # the part files, beside ``out``
     chunk_size: int = CHUNK_IMAGES  # images per part file
-    levels: int = 1        # image-pyramid levels (training/tiles.py)
     tiling: TileSettings | None = None  # the tiles and the pyramid, when set
+
+    @property
+    def levels(self) -> int:
+        """Image-pyramid levels of the run (1 without tiling; training/tiles.py)."""
+        return 1 if self.tiling is None else self.tiling.levels
 
 
 def _as_tuple(offsets: np.ndarray) -> tuple:
@@ -452,8 +456,7 @@ def plan_detection(checkpoint: str | Path, items: Sequence[tuple[int, Path]], ou
     if tiling is not None:
         key["tiling"] = tiling.key()
     return DetectionPlan(Path(checkpoint), ckpt, list(items), out, float(threshold), device, tasks, key,
-                         out.with_name(f".{out.name}.parts"), levels=1 if tiling is None else tiling.levels,
-                         tiling=tiling)
+                         out.with_name(f".{out.name}.parts"), tiling=tiling)
 
 
 def write_detections(plan: DetectionPlan, results: Sequence[tuple[int, np.ndarray, np.ndarray, float]],
@@ -576,7 +579,7 @@ def evaluate_and_detect(checkpoint: str | Path, dataset_dir: str | Path, detecti
     tiling = None
     if pyramid != 1 or level_thresholds:  # the pyramid alone: renders fit a tile
         tiling = TileSettings(levels=int(pyramid), thresholds=tuple(float(t) for t in level_thresholds or ()),
-                              **({} if handoff_px is None else {"handoff_px": float(handoff_px)}))
+                              handoff_px=PYRAMID_HANDOFF_PX if handoff_px is None else float(handoff_px))
     if tiling is not None and tiling.problem():
         raise InputError(tiling.problem())
     plan = plan_detection(checkpoint, dataset_images(dataset, ids), detections_out, threshold, device,

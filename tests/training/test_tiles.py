@@ -107,6 +107,24 @@ def test_every_crater_is_found_once_across_tiles_and_mapped_back_through_the_sca
     assert np.all(np.diff(scores) <= 0)  # merged, by descending score
 
 
+def _separate_craters(rng, n: int, side: float, a_max: float) -> np.ndarray:
+    """``n`` ellipses ``[x, y, a, 0.9 a, 0]`` in a ``side`` px square, a log-uniform in [3, a_max], none overlapping."""
+    accepted: list[list[float]] = []
+    while len(accepted) < n:
+        x, y, a = rng.uniform(0, side), rng.uniform(0, side), float(np.exp(rng.uniform(np.log(3), np.log(a_max))))
+        if all(np.hypot(x - c[0], y - c[1]) > 1.2 * (a + c[2]) for c in accepted):
+            accepted.append([x, y, a, 0.9 * a, 0.0])
+    return np.array(accepted)
+
+
+def _at_scale(craters: np.ndarray, s: float) -> np.ndarray:
+    """Image-pixel ellipses as seen in the image resampled by ``s`` (pixel centres at integers)."""
+    e = craters.copy()
+    e[:, :2] = (e[:, :2] + 0.5) * s - 0.5
+    e[:, 2:4] *= s
+    return e
+
+
 def test_pyramid_windows_split_the_sizes_between_levels():
     h = PYRAMID_HANDOFF_PX
     assert pyramid_window(0, 1) == (0.0, np.inf)
@@ -135,12 +153,7 @@ def test_the_command_lines_tiling_defaults_are_the_modules():
 def test_each_pyramid_level_keeps_its_craters_at_its_own_threshold(monkeypatch):
     """A stand-in detector that sees every crater at a score of its own, above the threshold it is asked for."""
     rng = np.random.default_rng(5)
-    accepted: list[list[float]] = []
-    while len(accepted) < 80:
-        x, y, a = rng.uniform(0, 512), rng.uniform(0, 512), float(np.exp(rng.uniform(np.log(3), np.log(40))))
-        if all(np.hypot(x - c[0], y - c[1]) > 1.2 * (a + c[2]) for c in accepted):
-            accepted.append([x, y, a, 0.9 * a, 0.0])
-    craters = np.array(accepted)
+    craters = _separate_craters(rng, 80, 512, 40.0)
     score = rng.uniform(0.5, 1.0, len(craters))
     image = np.zeros((512, 512), dtype=np.uint8)
     asked = []
@@ -151,9 +164,7 @@ def test_each_pyramid_level_keeps_its_craters_at_its_own_threshold(monkeypatch):
 
     def fake_ellipses(prediction, bias=None):
         s, min_score = asked[-1]
-        e = prediction.craters.copy()
-        e[:, :2] = (e[:, :2] + 0.5) * s - 0.5
-        e[:, 2:4] *= s
+        e = _at_scale(prediction.craters, s)
         seen = score >= min_score
         order = np.argsort(-score[seen], kind="stable")
         return e[seen][order], score[seen][order]
@@ -175,13 +186,7 @@ def test_each_pyramid_level_keeps_its_craters_at_its_own_threshold(monkeypatch):
 
 def test_a_pyramid_finds_craters_far_larger_than_the_detector_sees_once_each(monkeypatch):
     """A stand-in detector that sees craters of 3-20 px semi-major axis only, as the network nearly does."""
-    rng = np.random.default_rng(2)
-    accepted: list[list[float]] = []
-    while len(accepted) < 120:
-        x, y, a = rng.uniform(0, 1024), rng.uniform(0, 1024), float(np.exp(rng.uniform(np.log(3), np.log(150))))
-        if all(np.hypot(x - c[0], y - c[1]) > 1.2 * (a + c[2]) for c in accepted):
-            accepted.append([x, y, a, 0.9 * a, 0.0])
-    craters = np.array(accepted)
+    craters = _separate_craters(np.random.default_rng(2), 120, 1024, 150.0)
     image = np.zeros((1024, 1024), dtype=np.uint8)
     scale_seen = []
 
@@ -191,9 +196,7 @@ def test_a_pyramid_finds_craters_far_larger_than_the_detector_sees_once_each(mon
 
     def fake_ellipses(prediction, bias=None):
         s = scale_seen[-1]
-        e = prediction.craters.copy()
-        e[:, :2] = (e[:, :2] + 0.5) * s - 0.5
-        e[:, 2:4] *= s
+        e = _at_scale(prediction.craters, s)
         seen = (e[:, 2] >= 3) & (e[:, 2] <= 20)
         return e[seen], 1.0 - 0.001 * np.arange(int(seen.sum()))
 
