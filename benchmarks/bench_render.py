@@ -9,6 +9,11 @@ is reported per off-nadir angle, and the moon/legacy ratio of the medians. Write
 ``benchmarks/results/render.json``.
 
     python benchmarks/bench_render.py [--sizes 256 512 1024] [--threads 1] [--repeats 3] [--worlds legacy moon]
+                                      [--moon-octaves 4]
+
+``--moon-octaves N`` adds the moon world with an N-octave highland relief (``moon-N``, its own
+catalogue: ``catalogue.synthetic.highland_octaves``), interleaved with the others, so that the cost of
+the relief's octaves is measured in the same run.
 """
 
 from __future__ import annotations
@@ -48,8 +53,12 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--worlds", nargs="+", default=["legacy", "moon"], choices=["legacy", "moon"])
+    parser.add_argument("--moon-octaves", type=int, nargs="*", default=[],
+                        help="also the moon world with this many highland relief octaves (moon-N rows)")
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "render.json")
     args = parser.parse_args()
+    if any(not 1 <= n <= 8 for n in args.moon_octaves):
+        parser.error(f"--moon-octaves {args.moon_octaves}: each in 1..8")
     torch.set_num_threads(args.threads)
     world = SyntheticWorldConfig(seed=0, min_diameter_km=2.0, region_deg=(-20, 20, -20, 20))
     catalogue = {name: synthetic_catalogue_path(world, world=name) for name in ("legacy", "moon")}
@@ -57,6 +66,10 @@ def main() -> None:
     setups = {"legacy": (load_terrain(str(catalogue["legacy"])), legacy_render_config(**sensor)),
               "moon": (load_terrain(str(catalogue["moon"]), world="moon"), moon_render_config(**sensor))}
     setups = {name: setups[name] for name in args.worlds}
+    for octaves in args.moon_octaves:
+        other = SyntheticWorldConfig(seed=0, min_diameter_km=2.0, region_deg=(-20, 20, -20, 20), highland_octaves=octaves)
+        setups[f"moon-{octaves}"] = (load_terrain(str(synthetic_catalogue_path(other, world="moon")), world="moon"),
+                                     moon_render_config(**sensor))
     rows = []
     for size in args.sizes:
         camera = Camera.from_fov(size, size, 60.0)
@@ -84,8 +97,13 @@ def main() -> None:
                       f"(terrain {row['terrain_s']:.3f}, grid {row['grid_s']:.3f}, march {row['march_s']:.3f})")
             if "legacy" in times and "moon" in times:
                 ratio = statistics.median(times["moon"]) / statistics.median(times["legacy"])
-                rows[-1]["moon_over_legacy"] = ratio
+                next(r for r in rows[-len(setups):] if r["world"] == "moon")["moon_over_legacy"] = ratio
                 print(f"       moon / legacy = {ratio:.2f}")
+                for name in setups:
+                    if name.startswith("moon-"):
+                        other_ratio = statistics.median(times[name]) / statistics.median(times["legacy"])
+                        next(r for r in rows[-len(setups):] if r["world"] == name)["over_legacy"] = other_ratio
+                        print(f"       {name} / legacy = {other_ratio:.2f}")
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     result = {"benchmark": "datagen.render.render_view", "threads": args.threads, "cpu_count": os.cpu_count(),
               "load_average_1min_at_end": load, "machine": platform.processor() or platform.machine(),

@@ -43,7 +43,7 @@ class HighlandRelief:
     seed: int = 0
     slope: float = 0.06
     wavelength_m: float = 2000.0
-    octaves: int = 4
+    octaves: int = 6
     mare: float = 0.2
 
     def __post_init__(self) -> None:

@@ -21,6 +21,9 @@ catalogue:
     min_diameter_km: 2.0
     region_deg: null
     highland_relief: true
+    # 4 octaves (2-16 km): the relief of the world checkpoints/cda_cpu_moon.pt (stage 4) was trained and
+    # calibrated on; today's default is 6 (2-64 km, docs/world.md).
+    highland_octaves: 4
 render:
   world: moon
   bit_depth: 8

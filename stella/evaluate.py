@@ -119,6 +119,10 @@ class EvaluateConfig:
     #: the detector's metrics, navigation uses the catalogue's). ``moon`` since issue 22; ``legacy`` is the
     #: world of the first releases (fresh bowls of D >= 2 km only) and of ``checkpoints/cda_cpu.pt``.
     world: Literal["legacy", "moon"] = "moon"
+    #: Octaves of the moon world's highland relief in those renders (``catalogue.synthetic.highland_octaves``;
+    #: null: the world's default, 6). ``configs/evaluate.yaml`` sets 4, the relief ``checkpoints/cda_cpu_moon.pt``
+    #: was trained on (README, "Datasets"). No effect on the legacy world.
+    highland_octaves: int | None = bounded(None, ge=1, le=8)
 
     def validate(self) -> None:
         """Refuse a config without ``min_inliers`` or with an ``od_method`` that is none of its rows.
@@ -267,7 +271,8 @@ class StageLog:
 
 def _orbit_dataset(run_dir: Path, days: float, rendered: bool, workers: int, executor: str,
                    ray_address: str | None, progress: bool, log: StageLog, echo,
-                   device: str = "cpu", world: str = "legacy") -> tuple[Path, bool]:
+                   device: str = "cpu", world: str = "legacy",
+                   highland_octaves: int | None = None) -> tuple[Path, bool]:
     """The first ``days`` of the CRESENT-365 orbit as a dataset folder under the run folder
     (and whether it was built now)."""
     from datagen.dataset import build_dataset, load_dataset_config, orbit_poses, world_overrides  # heavy: torch
@@ -278,6 +283,8 @@ def _orbit_dataset(run_dir: Path, days: float, rendered: bool, workers: int, exe
     config_path = REPO_CONFIGS / "cresent365_dataset.yaml"
     orbit_path = REPO_CONFIGS / "cresent365.yaml"
     in_world = world_overrides(world)
+    if world == "moon" and highland_octaves is not None:
+        in_world.append(f"catalogue.synthetic.highland_octaves={int(highland_octaves)}")
     base = load_dataset_config(config_path, in_world)
     inputs = {"config": config_path, "orbit": orbit_path}
     if base.catalogue.path is None:  # the world's own catalogue (its rim heights depend on the world's terrain)
@@ -646,7 +653,8 @@ def _dataset_stage(state: _RunState, dataset_dir, orbit_days, catalogue) -> None
     if orbit_days is not None:
         dataset_dir, built = _orbit_dataset(state.run, float(orbit_days), not state.simulated, state.workers,
                                             state.executor, state.ray_address, state.progress, state.log,
-                                            state.echo, device=state.device, world=state.config.world)
+                                            state.echo, device=state.device, world=state.config.world,
+                                            highland_octaves=state.config.highland_octaves)
         if built:
             state.ran.append("dataset")
         check_dataset(Dataset(dataset_dir), not state.simulated, catalogue)

@@ -85,6 +85,19 @@ def test_an_orbit_evaluation_fits_the_orbit_and_writes_every_table_and_plot(orbi
     assert "`" not in html and "<code>" in html  # the Markdown's code spans are rendered, not shown as text
 
 
+def test_the_orbit_renders_use_the_relief_the_config_names(orbit_run):
+    # configs/evaluate.yaml pins the moon world's relief to 4 octaves (what cda_cpu_moon.pt was trained on):
+    # the dataset's catalogue is that world's copy, whose meta records the 4-octave relief.
+    from stella.evaluate import dataset_catalogue, load_evaluate_config
+    from stella.io.dataset import Dataset
+
+    run, _ = orbit_run
+    assert load_evaluate_config(CONFIGS / "evaluate.yaml").highland_octaves == 4
+    path = dataset_catalogue(Dataset(run / "dataset"))
+    meta = json.loads(path.with_name(path.stem + ".meta.json").read_text())
+    assert meta["world"] == "moon" and meta["highland_relief"]["octaves"] == 4
+
+
 def test_the_report_tables_equal_stella_metrics_on_the_same_files(orbit_run, tmp_path, capsys):
     from stella.cli import app
 

@@ -33,7 +33,7 @@ def test_relief_is_world_fixed_bounded_and_varies_at_its_wavelengths():
     order = np.random.default_rng(1).permutation(len(pts))
     assert np.array_equal(HighlandRelief(seed=3).raw_at_unit(pts[order]), h[order])
     assert np.all(np.abs(h) <= relief.max_height_m + 1e-9)
-    assert relief.max_height_m == pytest.approx(0.5 * 0.06 * (2000 + 4000 + 8000 + 16000))
+    assert relief.max_height_m == pytest.approx(0.5 * 0.06 * (2000 + 4000 + 8000 + 16000 + 32000 + 64000))
     # Hundreds of metres of relief, not a constant: rms over a few degrees of highland.
     assert 100.0 < float(np.std(h)) < relief.max_height_m
     # Another seed is another relief.
@@ -115,6 +115,27 @@ def test_every_height_of_the_moon_terrain_holds_the_relief(catalogues):
     a = np.full(30, 8000.0)
     centres, rims = rim_sample_points(lat[:30], lon[:30], a, 0.7 * a, np.zeros(30), 16)
     assert np.allclose(moon.heights_at_rims(centres, a, rims), moon.height_at_unit(rims))
+
+
+def test_highland_octaves_choose_the_relief_and_its_catalogue(catalogues):
+    # The default relief has 6 octaves (2-64 km); 4 octaves is the world cda_cpu_moon.pt was trained on,
+    # a catalogue of its own (its own key and rim heights), with the 4-octave relief recorded in its meta.
+    assert HighlandRelief().octaves == 6 and SyntheticWorldConfig().highland_octaves == 6
+    four = SyntheticWorldConfig(seed=0, min_diameter_km=4.0, region_deg=REGION, highland_octaves=4)
+    path = synthetic_catalogue_path(four, progress=False, world="moon")
+    assert path not in (catalogues["moon"], catalogues["legacy"])
+    assert load_terrain(str(path), world="moon").highland == HighlandRelief(seed=0, octaves=4)
+    shallow, deep = load_catalogue(path)["rim_height_m"].to_numpy(), load_catalogue(catalogues["moon"])["rim_height_m"].to_numpy()
+    assert float(np.std(deep - shallow)) > 100.0  # the 32 and 64 km octaves move rims by hundreds of metres
+    # The field itself: 6 octaves are the 4 plus two longer ones, bounded by their amplitudes and long-waved:
+    # points 200 m apart differ by far less in the added part than points degrees apart.
+    pts = _points(2000, seed=2)
+    added = HighlandRelief(seed=0).raw_at_unit(pts) - HighlandRelief(seed=0, octaves=4).raw_at_unit(pts)
+    assert np.all(np.abs(added) <= 0.5 * 0.06 * (32000 + 64000) + 1e-9) and float(np.std(added)) > 200.0
+    lat, lon = np.radians(0.5), np.radians(0.5)
+    near = latlon_to_unit(np.degrees([lat, lat]), np.degrees([lon, lon + 200.0 / MOON_RADIUS_M])).reshape(-1, 3)
+    step = np.diff(HighlandRelief(seed=0).raw_at_unit(near) - HighlandRelief(seed=0, octaves=4).raw_at_unit(near))
+    assert abs(float(step[0])) < 0.05 * float(np.std(added))
 
 
 def test_highland_relief_false_is_the_world_before_it(catalogues):
