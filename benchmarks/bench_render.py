@@ -19,6 +19,7 @@ the relief's octaves is measured in the same run.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -67,7 +68,7 @@ def main() -> None:
               "moon": (load_terrain(str(catalogue["moon"]), world="moon"), moon_render_config(**sensor))}
     setups = {name: setups[name] for name in args.worlds}
     for octaves in args.moon_octaves:
-        other = SyntheticWorldConfig(seed=0, min_diameter_km=2.0, region_deg=(-20, 20, -20, 20), highland_octaves=octaves)
+        other = dataclasses.replace(world, highland_octaves=octaves)
         setups[f"moon-{octaves}"] = (load_terrain(str(synthetic_catalogue_path(other, world="moon")), world="moon"),
                                      moon_render_config(**sensor))
     rows = []
@@ -96,14 +97,12 @@ def main() -> None:
                 print(f"{name:6s} {size:5d} px  off-nadir {off:4.0f} deg  median {row['median_s']:.3f} s  "
                       f"(terrain {row['terrain_s']:.3f}, grid {row['grid_s']:.3f}, march {row['march_s']:.3f})")
             if "legacy" in times and "moon" in times:
-                ratio = statistics.median(times["moon"]) / statistics.median(times["legacy"])
-                next(r for r in rows[-len(setups):] if r["world"] == "moon")["moon_over_legacy"] = ratio
-                print(f"       moon / legacy = {ratio:.2f}")
+                view_rows = {row["world"]: row for row in rows[-len(setups):]}
                 for name in setups:
-                    if name.startswith("moon-"):
-                        other_ratio = statistics.median(times[name]) / statistics.median(times["legacy"])
-                        next(r for r in rows[-len(setups):] if r["world"] == name)["over_legacy"] = other_ratio
-                        print(f"       {name} / legacy = {other_ratio:.2f}")
+                    if name.startswith("moon"):
+                        ratio = statistics.median(times[name]) / statistics.median(times["legacy"])
+                        view_rows[name]["moon_over_legacy" if name == "moon" else "over_legacy"] = ratio
+                        print(f"       {name} / legacy = {ratio:.2f}")
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     result = {"benchmark": "datagen.render.render_view", "threads": args.threads, "cpu_count": os.cpu_count(),
               "load_average_1min_at_end": load, "machine": platform.processor() or platform.machine(),
