@@ -13,11 +13,16 @@ per image on one core, and what its detections give ``stella locate`` (images po
 position error), through ``stella evaluate``. Prints a table and writes JSON.
 
     python benchmarks/bench_cda.py --checkpoint checkpoints/cda_cpu.pt --images 40
+
+``--world moon`` renders both sets in the moon world; ``--set KEY=VALUE`` (repeatable) overrides their
+dataset config further, e.g. ``--set catalogue.synthetic.crest_rims=true`` (docs/world.md, "Rim crests"),
+in a cache folder of its own.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import time
 from pathlib import Path
@@ -25,10 +30,13 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def build(name: str, out_dir: Path, images: int, workers: int, world: str = "legacy") -> Path:
+def build(name: str, out_dir: Path, images: int, workers: int, world: str = "legacy",
+          sets: tuple[str, ...] = ()) -> Path:
     from datagen.dataset import build_dataset, load_dataset_config, world_overrides
 
     folder = out_dir / (name if world == "legacy" else f"{name}_{world}")
+    if sets:  # a world of its own (e.g. catalogue.synthetic.crest_rims=true): a folder of its own
+        folder = folder.with_name(folder.name + "_" + hashlib.sha256("\n".join(sets).encode()).hexdigest()[:8])
     if (folder / "manifest.json").is_file() and (folder / "annotations.json").is_file():
         return folder
     if name == "cresent_plus_test":
@@ -37,12 +45,13 @@ def build(name: str, out_dir: Path, images: int, workers: int, world: str = "leg
     else:
         config_path = ROOT / "configs" / "cresent365_dataset.yaml"
         overrides = [f"limit={images}"]
-    config = load_dataset_config(config_path, overrides + world_overrides(world))
+    config = load_dataset_config(config_path, overrides + world_overrides(world) + list(sets))
     build_dataset(config, folder, workers=workers, config_path=config_path)
     return folder
 
 
-def run(checkpoint: Path, out_dir: Path, images: int, workers: int, world: str = "legacy") -> dict:
+def run(checkpoint: Path, out_dir: Path, images: int, workers: int, world: str = "legacy",
+        sets: tuple[str, ...] = ()) -> dict:
     import torch
 
     from stella.evaluate import evaluate, load_evaluate_config
@@ -50,9 +59,10 @@ def run(checkpoint: Path, out_dir: Path, images: int, workers: int, world: str =
     from training.evaluation import PAPER_TABLE3
 
     torch.set_num_threads(1)
-    results = {"checkpoint": str(checkpoint), "images_per_set": images, "world": world, "sets": {}}
+    results = {"checkpoint": str(checkpoint), "images_per_set": images, "world": world, "dataset_sets": list(sets),
+               "sets": {}}
     for name, paper in (("cresent_plus_test", "CRESENT+"), ("cresent365_test", "CRESENT-365")):
-        folder = build(name, out_dir, images, workers, world)
+        folder = build(name, out_dir, images, workers, world, sets)
         started = time.perf_counter()
         config = load_evaluate_config(None, [])
         run_dir = out_dir / f"eval_{folder.name}_{checkpoint.stem}"
@@ -97,9 +107,12 @@ def main() -> None:
     parser.add_argument("--out-dir", type=Path, default=Path("/tmp/bench_cda"))
     parser.add_argument("--world", choices=("legacy", "moon"), default="legacy",
                         help="render and label the test sets in this world (docs/world.md)")
+    parser.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                        help="a dataset-config override for both test sets (repeatable), e.g. "
+                             "catalogue.synthetic.crest_rims=true")
     parser.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "cda.json")
     args = parser.parse_args()
-    results = run(args.checkpoint, args.out_dir, args.images, args.workers, args.world)
+    results = run(args.checkpoint, args.out_dir, args.images, args.workers, args.world, tuple(args.sets))
     print_table(results)
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(results, indent=2) + "\n")

@@ -21,6 +21,11 @@ Real labelled sets are laid out as the team keeps them (``--data DIR``):
 ``--coverage`` adds, for the NAC labels, the share that any detection overlaps by the detection's score
 (one more run at the network's floor score): the recall no threshold can exceed with these boxes.
 
+``--box-scale F`` (a diagnostic) multiplies every detection's semi-axes by F before the NAC and render
+scoring, to measure what a box-size convention costs; the tables say so. It is never a detector setting and
+must not be chosen on these labels: give a factor that comes from elsewhere (e.g. the moon world's median
+rim-crest factor, 1.37; docs/world.md, "Rim crests").
+
 ``--renders DIR`` scores a render dataset's split (``--renders-split``, default ``test``) by the NAC rule
 and prints the same tables: its labels are the COCO boxes of the craters the images show (the checkpoint's
 training filter, ``data.min_label_contrast``), so the same network's box sizes on renders and on real
@@ -234,6 +239,9 @@ def score_boxes(model, items, threshold: float, bias, args, scale: float, levels
         ellipses, scores = detect_pyramid(model, image, threshold, bias=bias, tile=args.tile, overlap=args.overlap,
                                           scale=scale, levels=levels, level_thresholds=level_thresholds)
         seconds.append(time.perf_counter() - t0)
+        if args.box_scale != 1.0:  # the diagnostic of --box-scale (module docstring)
+            ellipses = ellipses.copy()
+            ellipses[:, 2:4] *= args.box_scale
         labels = np.asarray(labels, dtype=float).reshape(-1, 4)
         label_size = box_side(labels)
         labels = labels[label_size >= NAC_MIN_PX]
@@ -275,7 +283,7 @@ def score_boxes(model, items, threshold: float, bias, args, scale: float, levels
             "detections_per_image": n_det / max(n_images, 1),
             "labels_per_image": n_lab / max(n_images, 1), "by_size": by_size,
             "seconds_per_image": float(np.mean(seconds)) if seconds else 0.0, "scale": scale,
-            "pyramid_levels": levels}
+            "pyramid_levels": levels, "box_scale": args.box_scale}
 
 
 #: Score thresholds of the coverage diagnostic (``--coverage``).
@@ -369,7 +377,8 @@ def score_wac(model, folder: Path, threshold: float, bias, args, overlay_dir: Pa
 
 def print_box_set(title: str, r: dict) -> None:
     """The score and box-agreement tables of one set of labelled boxes (:func:`score_boxes`)."""
-    print(title)
+    print(title + ("" if r.get("box_scale", 1.0) == 1.0 else
+                   f"\nDIAGNOSTIC: every detection's axes scaled by {r['box_scale']:g} before scoring (--box-scale)"))
     print("| precision | recall | F1 | det/img | labels/img | s/image |\n|---|---|---|---|---|---|")
     print(f"| {r['precision']:.3f} | {r['recall']:.3f} | {r['f1']:.3f} | {r['detections_per_image']:.1f} | "
           f"{r['labels_per_image']:.1f} | {r['seconds_per_image']:.2f} |")
@@ -418,6 +427,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "real.json")
     parser.add_argument("--overlay-dir", type=Path, default=None, help="Write one overlay picture per set here.")
     parser.add_argument("--label", default="renders only", help="What the checkpoint was trained on (for the tables).")
+    parser.add_argument("--box-scale", type=float, default=1.0,
+                        help="A diagnostic: scale every detection's axes by this before the NAC and render scoring "
+                             "(what box size costs; never a detector setting).")
     args = parser.parse_args(argv)
     try:
         torch.set_num_threads(1)
@@ -425,6 +437,8 @@ def main(argv: list[str] | None = None) -> int:
         threshold = float(ckpt.get("threshold", 0.5)) if args.threshold is None else float(args.threshold)
         if not 0 <= threshold <= 1:
             raise InputError(f"--threshold, {threshold!r}: must lie in [0, 1]")
+        if not 0.25 <= args.box_scale <= 4:
+            raise InputError(f"--box-scale, {args.box_scale!r}: must lie in [0.25, 4]")
         for flag, levels, given in (("--nac-level-thresholds", args.nac_pyramid, args.nac_level_thresholds),
                                     ("--wac-level-thresholds", args.wac_pyramid, args.wac_level_thresholds)):
             if given is not None and (len(given) != levels or not all(0 <= t <= 1 for t in given)):

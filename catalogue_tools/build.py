@@ -263,6 +263,11 @@ class SyntheticWorldConfig:
     #: Octaves of that relief (wavelengths 2 km x 2^k). 6 (2-64 km) since 2026-12-22; 4 (2-16 km) is
     #: the world ``checkpoints/cda_cpu_moon.pt`` (stage 4) was trained on (docs/world.md).
     highland_octaves: int = bounded(6, ge=1, le=8)
+    #: The moon world's crater sizes are the rim crests degraded craters show today (as a catalogue
+    #: or a person labelling an image measures them), not their fresh rims, which diffusion has moved
+    #: the crest ~1.35x beyond for the median crater (docs/world.md, "Rim crests"). False keeps the
+    #: world ``checkpoints/cda_cpu_moon.pt`` was trained on. No effect on the legacy world.
+    crest_rims: bool = False
 
     def validate(self) -> None:
         if self.region_deg is not None:
@@ -305,6 +310,9 @@ def synthetic_catalogue_path(config: SyntheticWorldConfig, cache_dir: str | Path
     if world == "moon" and config.highland_relief:  # the legacy key stays as it was, so its caches are kept
         highland = HighlandRelief(seed=config.seed, octaves=config.highland_octaves)
         fields.update(world="moon", highland_relief=highland.to_dict())
+    crest = world == "moon" and bool(config.crest_rims)
+    if crest:  # keyed only when set, so the caches of the fresh-rim worlds are kept
+        fields.update(world="moon", crest_rims=True)
     key = json.dumps(fields, sort_keys=True)
     digest = hashlib.sha256(key.encode()).hexdigest()[:16]
     folder = Path(cache_dir) if cache_dir is not None else stella_cache_dir() / "catalogues"
@@ -319,9 +327,12 @@ def synthetic_catalogue_path(config: SyntheticWorldConfig, cache_dir: str | Path
         table, dem_name = rim_corrected(table, progress=progress)
     else:
         base = resolve_dem(None)
-        terrain = Terrain.from_catalogue(table, dem=base, world="moon", seed=config.seed, highland=highland)
+        terrain = Terrain.from_catalogue(table, dem=base, world="moon", seed=config.seed, highland=highland,
+                                         crest_rims=crest)
         table, dem_name = apply_rim_correction(table, terrain, progress=progress), base.name
         meta.update(world="moon", highland_relief=highland.to_dict(), seeds={"synthetic": config.seed})
+    if crest:
+        meta["crest_rims"] = True
     atomic_write_json(meta_path_for(path), {**meta, "dem": dem_name, "key": json.loads(key)})
     atomic_write_table(path, table)
     return path

@@ -203,6 +203,48 @@ def profile_tables() -> dict[str, np.ndarray]:
     return {"bowl": bowl, "rim": rim, "peak": peak, "rho": rho, "s": s_all}
 
 
+@functools.lru_cache(maxsize=1)
+def crest_radius_table() -> np.ndarray:
+    """Where each degraded profile is highest (its rim crest), in fresh-rim radii, by (class, s).
+
+    Diffusion lowers a crater's rim and moves its crest outwards: from 1.01 fresh radii (s = S_MIN)
+    to ~1.6 (s = S_MAX). The crest is the highest point of ``d bowl + h rim`` with the fresh depth d
+    and rim height h of Pike (1977) (a 1 km crater for the simple class, the table's diameter for
+    each complex class); the central peak and the floor fill lie well inside it and are left out.
+
+    Returns
+    -------
+    crest : numpy.ndarray of shape (1 + len(COMPLEX_TABLE_KM), N_S)
+        Rim-crest radius over the fresh rim radius, >= 1.
+    """
+    from catalogue_tools.dem import crater_depth_m, crater_rim_height_m  # cycle: dem imports this module
+
+    tables = profile_tables()
+    rho = tables["rho"]
+    diameters_m = 1000.0 * np.asarray([1.0, *COMPLEX_TABLE_KM])
+    depth, rim = crater_depth_m(diameters_m), crater_rim_height_m(diameters_m)
+    relief = depth[:, None, None] * tables["bowl"] + rim[:, None, None] * tables["rim"][None]
+    outside = rho >= 1.0 - 1e-9  # the fresh crest is at 1; degradation only moves it out
+    crest = rho[outside][np.argmax(relief[:, :, outside], axis=2)]
+    return np.maximum(crest, 1.0)
+
+
+def crest_factor(morph: np.ndarray, s_idx: np.ndarray) -> np.ndarray:
+    """Rim-crest radius over fresh-rim radius of craters of bowl class ``morph`` and diffusion index ``s_idx``.
+
+    Parameters
+    ----------
+    morph, s_idx : numpy.ndarray of shape (N,), int
+        Bowl class (:func:`morph_class`) and diffusion-length index (:func:`s_index`).
+
+    Returns
+    -------
+    factor : numpy.ndarray of shape (N,)
+        :func:`crest_radius_table` at each crater, >= 1.
+    """
+    return crest_radius_table()[np.asarray(morph, dtype=np.int64), np.asarray(s_idx, dtype=np.int64)]
+
+
 def morph_class(diameter_km: np.ndarray) -> np.ndarray:
     """Bowl table class of each crater: 0 (simple) below the transition, else the nearest complex table.
 
@@ -357,8 +399,9 @@ def fill_level_m(depth_m: np.ndarray, rim_height_m: np.ndarray, morph: np.ndarra
 
 
 def rim_crest_m(depth_m: np.ndarray, rim_height_m: np.ndarray, peak_m: np.ndarray, morph: np.ndarray,
-                s_idx: np.ndarray, fill_m: np.ndarray) -> np.ndarray:
-    """Relief of each crater on its own rim (rho = 1), m.
+                s_idx: np.ndarray, fill_m: np.ndarray, rho: np.ndarray | None = None) -> np.ndarray:
+    """Relief of each crater on its own rim (rho = 1, or ``rho`` fresh radii: a crest-rim crater's
+    :attr:`CraterShapes.crest_rho`), m.
 
     Parameters
     ----------
@@ -368,14 +411,16 @@ def rim_crest_m(depth_m: np.ndarray, rim_height_m: np.ndarray, peak_m: np.ndarra
         Bowl class and diffusion-length index.
     fill_m : numpy.ndarray of shape (N,)
         Floor fill level, m (-inf: none).
+    rho : numpy.ndarray of shape (N,) or None
+        Where the rim is, in fresh-rim radii (None: 1).
 
     Returns
     -------
     crest_m : numpy.ndarray of shape (N,)
         Rim-crest height relative to the surroundings, m.
     """
-    one = np.ones(np.shape(depth_m))
-    return profile_m(one, depth_m, rim_height_m, peak_m, morph, s_idx, fill_m)
+    at = np.ones(np.shape(depth_m)) if rho is None else np.broadcast_to(np.asarray(rho, dtype=float), np.shape(depth_m))
+    return profile_m(at, depth_m, rim_height_m, peak_m, morph, s_idx, fill_m)
 
 
 def depth_to_diameter(diameter_m: np.ndarray, degradation: np.ndarray) -> np.ndarray:
@@ -437,6 +482,8 @@ class CraterShapes:
     #: u = R (p . u_row) / (p . up), v likewise (the legacy arithmetic folded into one dot product).
     u_row: np.ndarray | None = None
     v_row: np.ndarray | None = None
+    #: (n,) rim-crest radius in fresh radii of crest-rim craters (``build(crest_rims=True)``); None: 1.
+    crest_rho: np.ndarray | None = None
     extent_radii: float = 2.0
 
     def __len__(self) -> int:
@@ -444,10 +491,16 @@ class CraterShapes:
 
     @classmethod
     def build(cls, lat_deg, lon_deg, a_m, b_m, theta_rad, depth_m=None, rim_height_m=None,
-              degradation=None, up=None) -> "CraterShapes":
+              degradation=None, up=None, crest_rims: bool = False) -> "CraterShapes":
         """Shapes of craters at (lat, lon) with rim semi-axes a >= b (m) and angle theta (from East towards North).
 
         ``degradation`` (N,) in [0, 1] selects the moon morphology; None the legacy one.
+
+        ``crest_rims`` (moon morphology only): a and b are the rim crest a degraded crater shows today,
+        as a catalogue measures it, not its fresh rim. Diffusion moves the crest outwards by
+        :func:`crest_factor` (up to ~1.6), so each crater is drawn as the fresh crater of semi-axes
+        a / c and b / c (depth and rim height of Pike 1977 at diameter (a + b) / c unless given) whose
+        degraded crest lies on (a, b). False: a and b are the fresh rim (the crest lies outside it).
 
         Parameters
         ----------
@@ -464,6 +517,8 @@ class CraterShapes:
             State of decay (see above).
         up : numpy.ndarray of shape (N, 3) or None
             Unit centre vectors, ``MOON_FIXED`` (None: from ``lat_deg``, ``lon_deg``).
+        crest_rims : bool
+            See above.
 
         Returns
         -------
@@ -475,6 +530,11 @@ class CraterShapes:
         a = np.asarray(a_m, dtype=float).reshape(-1)
         b = np.asarray(b_m, dtype=float).reshape(-1)
         theta = np.asarray(theta_rad, dtype=float).reshape(-1)
+        d_km = (a + b) / 1000.0  # the class and the peak follow the diameter the crater shows
+        crest_rho = None
+        if degradation is not None and crest_rims:
+            crest_rho = crest_factor(morph_class(d_km), s_index(np.asarray(degradation, dtype=float).reshape(-1)))
+            a, b = a / crest_rho, b / crest_rho
         diameter = a + b
         depth = crater_depth_m(diameter) if depth_m is None else np.asarray(depth_m, dtype=float).reshape(-1)
         rim = crater_rim_height_m(diameter) if rim_height_m is None else np.asarray(rim_height_m, dtype=float).reshape(-1)
@@ -487,7 +547,6 @@ class CraterShapes:
         if degradation is None:
             return cls(**common, extent_radii=RELIEF_EXTENT_RADII)
         u = np.asarray(degradation, dtype=float).reshape(-1)
-        d_km = diameter / 1000.0
         morph = morph_class(d_km)
         si = s_index(u)
         c, s = common["cos_theta"][:, None], common["sin_theta"][:, None]
@@ -496,7 +555,7 @@ class CraterShapes:
         v_row = (north * c - east * s) * (MOON_RADIUS_M / np.maximum(b, 1e-9))[:, None]
         return cls(**common, peak_m=peak_fraction(d_km) * depth, morph=morph, s_idx=si,
                    fill_m=fill_level_m(depth, rim, morph, si, u), halo=halo_amplitude(u), u_row=u_row, v_row=v_row,
-                   extent_radii=EXTENT_RADII)
+                   crest_rho=crest_rho, extent_radii=EXTENT_RADII)
 
     def subset(self, index: np.ndarray) -> "CraterShapes":
         """The shapes of the craters selected by ``index``.

@@ -19,6 +19,8 @@ worst_images: 4
 world: moon                # --orbit-days renders: moon or legacy (docs/world.md; --set world=legacy with cda_cpu.pt)
 highland_octaves: 4        # the moon world's relief octaves in those renders: 4 (2-16 km), the world cda_cpu_moon.pt
                            # was trained on; null or 6: today's moon world (docs/world.md)
+crest_rims: true           # crater sizes are the rim crests one sees (docs/world.md, "Rim crests"): the world whose
+                           # renders cda_cpu_moon.pt's ellipse calibration was measured on (since 2026-12-25)
 prior: fixed               # or sequential: priors predicted by STELLA-OD from the earlier fixes (--prior)
 sequential:                # docs/methods.md, section 8 (the sequential prior)
   k_sigma: 3.0             # box half-width in OD sigmas ...

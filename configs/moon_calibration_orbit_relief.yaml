@@ -1,5 +1,12 @@
 # configs/moon_calibration_orbit.yaml in today's moon world (the highland relief, the auto-exposing camera):
 #   datagen dataset --config configs/moon_calibration_orbit_relief.yaml --out runs/cal_orbit_relief --limit 80 --workers 2
+# Since 2026-12-25 the shipped checkpoints/cda_cpu_moon.pt holds the calibration on this config's crest-rim world
+# (docs/world.md, "Rim crests"; README, "Stage 8"), the world configs/evaluate.yaml renders:
+#   datagen dataset --config configs/moon_calibration_orbit_relief.yaml --set catalogue.synthetic.crest_rims=true \
+#     --out runs/cal_orbit_crest --limit 80 --workers 2
+#   train calibrate --checkpoint checkpoints/cda_cpu_moon.pt --dataset runs/cal_orbit_crest --split all \
+#     --out checkpoints/cda_cpu_moon.pt --workers 2
+# What follows is the history of the calibrations before it.
 # Calibration renders of the moon world for `train calibrate` in the mission's own geometry: 80 images of
 # configs/moon_calibration_orbit_poses.yaml (CRESENT-365's orbit design 30 days on), rendered as `stella
 # evaluate --set world=moon` renders the orbit. The shipped checkpoints/cda_cpu_moon.pt holds this calibration

@@ -247,7 +247,8 @@ def background_crater_set(world: Any, position_moon: np.ndarray, R_moon_from_cam
             relief = CraterRelief(craters.lat_deg[bigger], craters.lon_deg[bigger], craters.a_m[bigger],
                                   craters.b_m[bigger], craters.theta_rad[bigger], degradation=craters.degradation[bigger])
             height[mine] += relief.height_at_unit(shapes.up[mine])
-    height += rim_crest_m(shapes.depth_m, shapes.rim_height_m, shapes.peak_m, shapes.morph, shapes.s_idx, shapes.fill_m)
+    height += rim_crest_m(shapes.depth_m, shapes.rim_height_m, shapes.peak_m, shapes.morph, shapes.s_idx, shapes.fill_m,
+                          rho=shapes.crest_rho)
     centres = shapes.up * (MOON_RADIUS_M + height)[:, None]
     return CraterSet.from_arrays(craters.crater_id, centres, craters.a_m, craters.b_m, craters.theta_rad)
 

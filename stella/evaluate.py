@@ -123,6 +123,9 @@ class EvaluateConfig:
     #: null: the world's default, 6). ``configs/evaluate.yaml`` sets 4, the relief ``checkpoints/cda_cpu_moon.pt``
     #: was trained on (README, "Datasets"). No effect on the legacy world.
     highland_octaves: int | None = bounded(None, ge=1, le=8)
+    #: The moon world's crater sizes in those renders are rim crests (``catalogue.synthetic.crest_rims``;
+    #: docs/world.md, "Rim crests"): true for a detector trained on that world. No effect on the legacy world.
+    crest_rims: bool = False
 
     def validate(self) -> None:
         """Refuse a config without ``min_inliers`` or with an ``od_method`` that is none of its rows.
@@ -272,7 +275,7 @@ class StageLog:
 def _orbit_dataset(run_dir: Path, days: float, rendered: bool, workers: int, executor: str,
                    ray_address: str | None, progress: bool, log: StageLog, echo,
                    device: str = "cpu", world: str = "legacy",
-                   highland_octaves: int | None = None) -> tuple[Path, bool]:
+                   highland_octaves: int | None = None, crest_rims: bool = False) -> tuple[Path, bool]:
     """The first ``days`` of the CRESENT-365 orbit as a dataset folder under the run folder
     (and whether it was built now)."""
     from datagen.dataset import build_dataset, load_dataset_config, orbit_poses, world_overrides  # heavy: torch
@@ -285,6 +288,8 @@ def _orbit_dataset(run_dir: Path, days: float, rendered: bool, workers: int, exe
     in_world = world_overrides(world)
     if world == "moon" and highland_octaves is not None:
         in_world.append(f"catalogue.synthetic.highland_octaves={int(highland_octaves)}")
+    if world == "moon" and crest_rims:
+        in_world.append("catalogue.synthetic.crest_rims=true")
     base = load_dataset_config(config_path, in_world)
     inputs = {"config": config_path, "orbit": orbit_path}
     if base.catalogue.path is None:  # the world's own catalogue (its rim heights depend on the world's terrain)
@@ -654,7 +659,8 @@ def _dataset_stage(state: _RunState, dataset_dir, orbit_days, catalogue) -> None
         dataset_dir, built = _orbit_dataset(state.run, float(orbit_days), not state.simulated, state.workers,
                                             state.executor, state.ray_address, state.progress, state.log,
                                             state.echo, device=state.device, world=state.config.world,
-                                            highland_octaves=state.config.highland_octaves)
+                                            highland_octaves=state.config.highland_octaves,
+                                            crest_rims=state.config.crest_rims)
         if built:
             state.ran.append("dataset")
         check_dataset(Dataset(dataset_dir), not state.simulated, catalogue)

@@ -70,3 +70,22 @@ def test_the_label_extent_half_drop_radius_scales_with_how_tight_the_box_is_draw
         radii[name] = half_drop_radius(profiles.mean(axis=0))[1]
     assert 0.95 <= radii["edge"] <= 1.2
     assert radii["tight"] / radii["edge"] == pytest.approx(1.25, abs=0.08)
+
+
+def test_box_scale_scales_the_detections_before_scoring_and_is_recorded(monkeypatch):
+    import types
+
+    import bench_real
+
+    # One label of 20 px and one detection of 0.7 its side at the same centre: no match at IoU 0.5, as drawn;
+    # scaled by 1 / 0.7, the same detection matches.
+    ellipses = np.array([[50.0, 50.0, 7.0, 7.0, 0.0]])
+    monkeypatch.setattr(bench_real, "detect_pyramid", lambda *a, **k: (ellipses.copy(), np.array([0.9])))
+    items = [(np.zeros((100, 100), np.uint8), np.array([[40.0, 40.0, 60.0, 60.0]]))]
+    args = types.SimpleNamespace(tile=1024, overlap=128, box_scale=1.0)
+    as_drawn = bench_real.score_boxes(None, items, 0.5, None, args, 1.0, 1, None, None)
+    assert as_drawn["true_positives"] == 0 and as_drawn["box_scale"] == 1.0
+    args.box_scale = 1.0 / 0.7
+    scaled = bench_real.score_boxes(None, items, 0.5, None, args, 1.0, 1, None, None)
+    assert scaled["true_positives"] == 1 and scaled["box_scale"] == pytest.approx(1.0 / 0.7)
+    assert ellipses[0, 2] == 7.0  # the detector's own ellipses are left as they were

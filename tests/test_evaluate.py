@@ -86,16 +86,18 @@ def test_an_orbit_evaluation_fits_the_orbit_and_writes_every_table_and_plot(orbi
 
 
 def test_the_orbit_renders_use_the_relief_the_config_names(orbit_run):
-    # configs/evaluate.yaml pins the moon world's relief to 4 octaves (what cda_cpu_moon.pt was trained on):
-    # the dataset's catalogue is that world's copy, whose meta records the 4-octave relief.
+    # configs/evaluate.yaml pins the moon world's relief to 4 octaves (what cda_cpu_moon.pt was trained on) and its
+    # crest rims: the dataset's catalogue is that world's copy, whose meta records both.
     from stella.evaluate import dataset_catalogue, load_evaluate_config
     from stella.io.dataset import Dataset
 
     run, _ = orbit_run
     assert load_evaluate_config(CONFIGS / "evaluate.yaml").highland_octaves == 4
+    assert load_evaluate_config(CONFIGS / "evaluate.yaml").crest_rims is True
     path = dataset_catalogue(Dataset(run / "dataset"))
     meta = json.loads(path.with_name(path.stem + ".meta.json").read_text())
     assert meta["world"] == "moon" and meta["highland_relief"]["octaves"] == 4
+    assert meta["crest_rims"] is True  # and the crest-rim world the shipped calibration was measured on
 
 
 def test_the_report_tables_equal_stella_metrics_on_the_same_files(orbit_run, tmp_path, capsys):

@@ -16,6 +16,9 @@ from typing import Literal, Sequence
 from stella.config import bounded, load_config
 from stella.errors import ConfigError
 
+#: The parts of the network ``model.frozen_parts`` may name (``training.model.FROZEN_PARTS`` holds their modules).
+FROZEN_PART_NAMES = ("fpn", "rpn", "box_head", "mask_head")
+
 
 # Ranges are declared beside each field (:func:`stella.config.bounded`) and checked by the loader, which
 # names the config file (or ``--set``) and the full key; :func:`training.checkpoint.checkpoint_config`
@@ -39,6 +42,10 @@ class ModelConfig:
     #: strides 2-4, where the depthwise-convolution backward pass dominates a CPU step; with
     #: ImageNet weights freezing them costs little (torchvision freezes blocks 0-6 by default).
     frozen_blocks: int = bounded(0, ge=0, le=15)
+    #: Parts of the network kept frozen besides the blocks (:data:`FROZEN_PART_NAMES`: ``fpn``, ``rpn``,
+    #: ``box_head``, ``mask_head``): with ``frozen_blocks: 15`` and ``[fpn, rpn]``, fine-tuning retrains the box
+    #: and mask heads alone on an initial checkpoint's features and proposals.
+    frozen_parts: tuple[str, ...] = ()
     fpn_channels: int = bounded(64, ge=1)
     anchor_sizes_px: tuple[float, ...] = bounded((8.0, 16.0, 32.0, 64.0, 128.0), gt=0, le=4096)
     aspect_ratios: tuple[float, ...] = bounded((0.5, 1.0, 2.0), gt=0, le=100)
@@ -75,6 +82,10 @@ class ModelConfig:
     def validate(self) -> None:
         if self.frozen_blocks and not self.pretrained:
             raise ConfigError("field 'model.frozen_blocks': frozen blocks need model.pretrained=true")
+        unknown = [part for part in self.frozen_parts if part not in FROZEN_PART_NAMES]
+        if unknown:
+            raise _bad("model.frozen_parts", list(self.frozen_parts),
+                       f"{unknown[0]!r} is none of {list(FROZEN_PART_NAMES)}")
         if len(self.anchor_sizes_px) != 5:
             raise _bad("model.anchor_sizes_px", list(self.anchor_sizes_px),
                        "needs one size per feature level (5: strides 4, 8, 16, 32, 64)")

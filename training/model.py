@@ -353,6 +353,15 @@ class SizeBalancedRoIHeads(RoIHeads):
         return torch.cat([large, small, negative])
 
 
+#: The modules of each part ``model.frozen_parts`` may name (keyed as ``training.config.FROZEN_PART_NAMES``).
+FROZEN_PARTS = {
+    "fpn": lambda model: [model.backbone.fpn],
+    "rpn": lambda model: [model.rpn],
+    "box_head": lambda model: [model.roi_heads.box_head, model.roi_heads.box_predictor],
+    "mask_head": lambda model: [model.roi_heads.mask_head, model.roi_heads.mask_predictor],
+}
+
+
 def build_model(config: ModelConfig, image_size_px: int = 1024, load_imagenet: bool = True) -> MaskRCNN:
     """The crater Mask R-CNN. Images are never resized: ``image_size_px`` only sets the
     transform's nominal size, and :func:`set_image_size` follows each batch.
@@ -412,6 +421,9 @@ def build_model(config: ModelConfig, image_size_px: int = 1024, load_imagenet: b
         heads.detections_per_img, heads.mask_roi_pool, heads.mask_head, heads.mask_predictor,
         large_px=config.roi_large_px)
     model.transform = KeepSizeTransform(image_size_px, image_size_px, list(IMAGE_MEAN), list(IMAGE_STD))
+    for part in config.frozen_parts:
+        for module in FROZEN_PARTS[part](model):
+            module.requires_grad_(False)
     return model
 
 

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from stella.errors import ConfigError
 from training.config import ModelConfig, load_train_config
 from training.inference import predict
 from training.model import build_backbone, build_model, set_image_size
@@ -219,3 +220,22 @@ def test_folding_refuses_a_training_model():
 
     with pytest.raises(ValueError, match="eval mode"):
         fold_batchnorm(build_backbone(ModelConfig(pretrained=False), load_imagenet=False).train())
+
+
+def test_frozen_parts_leave_only_the_other_parts_to_train():
+    # Heads-only fine-tuning (configs/train_cda_cpu_moon_stage8_heads.yaml): blocks, FPN and RPN frozen.
+    model = build_model(ModelConfig(pretrained=True, frozen_blocks=15, frozen_parts=("fpn", "rpn")), image_size_px=256,
+                        load_imagenet=False)
+    trainable = {name.split(".")[0] + "." + name.split(".")[1] for name, p in model.named_parameters() if p.requires_grad}
+    assert trainable == {"roi_heads.box_head", "roi_heads.box_predictor", "roi_heads.mask_head", "roi_heads.mask_predictor"}
+    heads_frozen = build_model(ModelConfig(pretrained=False, frozen_parts=("box_head", "mask_head")), image_size_px=256)
+    frozen = {name.split(".")[1] for name, p in heads_frozen.named_parameters() if not p.requires_grad}
+    assert frozen == {"box_head", "box_predictor", "mask_head", "mask_predictor"}
+    assert all(p.requires_grad for p in build_model(ModelConfig(pretrained=False), image_size_px=256).parameters())
+
+
+def test_an_unknown_frozen_part_is_one_clear_error(tmp_path):
+    path = tmp_path / "train.yaml"
+    path.write_text("name: t\nmodel:\n  frozen_parts: [fpn, heads]\n")
+    with pytest.raises(ConfigError, match=r"field 'model.frozen_parts'.*'heads' is none of"):
+        load_train_config(path)
