@@ -303,6 +303,9 @@ def nac_coverage(model, folder: Path, bias, args) -> dict:
     for image, labels in nac_items(folder):
         ellipses, scores = detect_pyramid(model, image, floor, bias=bias, tile=args.tile, overlap=args.overlap,
                                           scale=args.nac_scale, levels=args.nac_pyramid)
+        if args.box_scale != 1.0:  # the same diagnostic as the scores beside it
+            ellipses = ellipses.copy()
+            ellipses[:, 2:4] *= args.box_scale
         boxes = ellipse_boxes(ellipses)
         keep = box_side(boxes) >= NAC_MIN_PX
         boxes, scores = boxes[keep], scores[keep]

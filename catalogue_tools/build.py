@@ -270,6 +270,10 @@ class SyntheticWorldConfig:
     crest_rims: bool = False
 
     def validate(self) -> None:
+        if self.crest_rims and not self.highland_relief:
+            raise ConfigError("field 'catalogue.synthetic.crest_rims', value True: needs "
+                              "catalogue.synthetic.highland_relief=true (the catalogue's rim heights are taken on the "
+                              "moon terrain only with the relief)")
         if self.region_deg is not None:
             if len(self.region_deg) != 4:
                 raise ConfigError(f"field 'catalogue.synthetic.region_deg', value {list(self.region_deg)!r}: "

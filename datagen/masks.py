@@ -245,7 +245,8 @@ def background_crater_set(world: Any, position_moon: np.ndarray, R_moon_from_cam
         mine = np.flatnonzero(craters.level == level)
         if bigger.size:
             relief = CraterRelief(craters.lat_deg[bigger], craters.lon_deg[bigger], craters.a_m[bigger],
-                                  craters.b_m[bigger], craters.theta_rad[bigger], degradation=craters.degradation[bigger])
+                                  craters.b_m[bigger], craters.theta_rad[bigger], degradation=craters.degradation[bigger],
+                                  crest_rims=bool(getattr(world, "crest_rims", False)))  # as the renderer draws them
             height[mine] += relief.height_at_unit(shapes.up[mine])
     height += rim_crest_m(shapes.depth_m, shapes.rim_height_m, shapes.peak_m, shapes.morph, shapes.s_idx, shapes.fill_m,
                           rho=shapes.crest_rho)

@@ -96,3 +96,39 @@ def test_a_bad_crest_rims_field_is_one_clear_error(crest_catalogue, tmp_path):
     (tmp_path / "catalogue.meta.json").write_text(json.dumps({**meta, "crest_rims": "yes"}))
     with pytest.raises(InputError, match="field 'crest_rims', value 'yes'"):
         Terrain.from_catalogue(path, world="moon")
+
+
+def test_background_labels_of_a_crest_world_stand_on_the_crest_relief_the_renderer_draws(monkeypatch):
+    # Labels of craters inside bigger background craters take their height on those craters' relief: in a crest
+    # world that relief is the crest-rim one (the renderer's Terrain.background_shapes), not the fresh-rim one.
+    import datagen.masks as masks
+    from catalogue_tools.synthetic import BackgroundPopulation
+    from stella.geometry import Camera
+
+    built = []
+
+    class Recording(CraterRelief):
+        def __init__(self, *args, **kwargs):
+            built.append(kwargs.get("crest_rims", False))
+            super().__init__(*args, **kwargs)
+
+    monkeypatch.setattr(masks, "CraterRelief", Recording)
+    camera = Camera.from_fov(256, 256, 30.0)
+    position = np.array([MOON_RADIUS_M + 60000.0, 0.0, 0.0])
+    R = np.column_stack([[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]])  # nadir: boresight -x
+    heights = {}
+    for crest in (False, True):
+        world = Terrain(world="moon", background=BackgroundPopulation(0, 20000.0), crest_rims=crest)
+        craters = masks.background_crater_set(world, position, R, camera, masks.MaskConfig())
+        heights[crest] = np.linalg.norm(craters.centres_moon, axis=1) - MOON_RADIUS_M
+        assert built and set(built) == {crest}  # nested craters were found, on the relief of this world
+        built.clear()
+    assert heights[True].shape == heights[False].shape and not np.allclose(heights[True], heights[False])
+
+
+def test_crest_rims_need_the_highland_relief():
+    from catalogue_tools.build import SyntheticWorldConfig
+    from stella.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="field 'catalogue.synthetic.crest_rims'"):
+        SyntheticWorldConfig(crest_rims=True, highland_relief=False).validate()
