@@ -221,6 +221,15 @@ def shown_label_boxes(dataset: Dataset, ids, min_contrast: float, below_px: floa
         yield image, boxes
 
 
+def box_scaled(ellipses: np.ndarray, factor: float) -> np.ndarray:
+    """The ellipses with their semi-axes multiplied by ``factor`` (``--box-scale``, a diagnostic; a copy unless 1)."""
+    if factor == 1.0:
+        return ellipses
+    scaled = np.array(ellipses, dtype=float, copy=True)
+    scaled[:, 2:4] *= factor
+    return scaled
+
+
 def score_boxes(model, items, threshold: float, bias, args, scale: float, levels: int, level_thresholds,
                 overlay_path: Path | None) -> dict:
     """Precision, recall and F1 by size, and the box-agreement diagnostic, of labelled boxes.
@@ -239,9 +248,7 @@ def score_boxes(model, items, threshold: float, bias, args, scale: float, levels
         ellipses, scores = detect_pyramid(model, image, threshold, bias=bias, tile=args.tile, overlap=args.overlap,
                                           scale=scale, levels=levels, level_thresholds=level_thresholds)
         seconds.append(time.perf_counter() - t0)
-        if args.box_scale != 1.0:  # the diagnostic of --box-scale (module docstring)
-            ellipses = ellipses.copy()
-            ellipses[:, 2:4] *= args.box_scale
+        ellipses = box_scaled(ellipses, args.box_scale)
         labels = np.asarray(labels, dtype=float).reshape(-1, 4)
         label_size = box_side(labels)
         labels = labels[label_size >= NAC_MIN_PX]
@@ -303,9 +310,7 @@ def nac_coverage(model, folder: Path, bias, args) -> dict:
     for image, labels in nac_items(folder):
         ellipses, scores = detect_pyramid(model, image, floor, bias=bias, tile=args.tile, overlap=args.overlap,
                                           scale=args.nac_scale, levels=args.nac_pyramid)
-        if args.box_scale != 1.0:  # the same diagnostic as the scores beside it
-            ellipses = ellipses.copy()
-            ellipses[:, 2:4] *= args.box_scale
+        ellipses = box_scaled(ellipses, args.box_scale)
         boxes = ellipse_boxes(ellipses)
         keep = box_side(boxes) >= NAC_MIN_PX
         boxes, scores = boxes[keep], scores[keep]

@@ -816,7 +816,6 @@ class Terrain:
     def __init__(self, dem: GriddedDEM | None = None, relief: CraterRelief | None = None, background: Any = None,
                  albedo_map: GriddedDEM | None = None, world: str = "legacy", seed: int = 0,
                  highland: HighlandRelief | None = None, crest_rims: bool = False) -> None:
-        self.crest_rims = bool(crest_rims)
         self.dem = dem
         self.relief = relief
         self.background = background
@@ -824,6 +823,7 @@ class Terrain:
         self.world = world
         self.seed = int(seed)
         self.highland = highland
+        self.crest_rims = bool(crest_rims)
 
     @classmethod
     def from_catalogue(cls, catalogue: str | Path | pa.Table, dem: GriddedDEM | str | Path | None = None,
@@ -936,6 +936,22 @@ class Terrain:
         """
         return CraterShapes.build(craters.lat_deg, craters.lon_deg, craters.a_m, craters.b_m, craters.theta_rad,
                                   degradation=craters.degradation, crest_rims=self.crest_rims)
+
+    def background_relief(self, craters: Any) -> CraterRelief:
+        """The summed relief of background craters, drawn as :meth:`background_shapes` draws them.
+
+        Parameters
+        ----------
+        craters : catalogue_tools.synthetic.BackgroundCraters
+            The craters (degrees, m, rad; with ``degradation``).
+
+        Returns
+        -------
+        relief : CraterRelief
+            Their relief (``height_at_unit``).
+        """
+        return CraterRelief(craters.lat_deg, craters.lon_deg, craters.a_m, craters.b_m, craters.theta_rad,
+                            degradation=craters.degradation, crest_rims=self.crest_rims)
 
     def albedo_at_unit(self, points_unit: np.ndarray) -> np.ndarray:
         """Relative albedo of the base map (1 = highlands) at unit vectors (..., 3); 1 without a map.

@@ -225,8 +225,7 @@ def crest_radius_table() -> np.ndarray:
     depth, rim = crater_depth_m(diameters_m), crater_rim_height_m(diameters_m)
     relief = depth[:, None, None] * tables["bowl"] + rim[:, None, None] * tables["rim"][None]
     outside = rho >= 1.0 - 1e-9  # the fresh crest is at 1; degradation only moves it out
-    crest = rho[outside][np.argmax(relief[:, :, outside], axis=2)]
-    return np.maximum(crest, 1.0)
+    return rho[outside][np.argmax(relief[:, :, outside], axis=2)]
 
 
 def crest_factor(morph: np.ndarray, s_idx: np.ndarray) -> np.ndarray:

@@ -49,7 +49,6 @@ import numpy as np
 import pyarrow as pa
 from tqdm import tqdm
 
-from catalogue_tools.dem import CraterRelief
 from catalogue_tools.morphology import rim_crest_m
 from catalogue_tools.schema import crater_set, load_catalogue
 from datagen.terrain_sampling import line_of_sight_clear, load_terrain
@@ -244,10 +243,7 @@ def background_crater_set(world: Any, position_moon: np.ndarray, R_moon_from_cam
         bigger = np.flatnonzero(craters.level < level)
         mine = np.flatnonzero(craters.level == level)
         if bigger.size:
-            relief = CraterRelief(craters.lat_deg[bigger], craters.lon_deg[bigger], craters.a_m[bigger],
-                                  craters.b_m[bigger], craters.theta_rad[bigger], degradation=craters.degradation[bigger],
-                                  crest_rims=bool(getattr(world, "crest_rims", False)))  # as the renderer draws them
-            height[mine] += relief.height_at_unit(shapes.up[mine])
+            height[mine] += world.background_relief(craters.subset(bigger)).height_at_unit(shapes.up[mine])
     height += rim_crest_m(shapes.depth_m, shapes.rim_height_m, shapes.peak_m, shapes.morph, shapes.s_idx, shapes.fill_m,
                           rho=shapes.crest_rho)
     centres = shapes.up * (MOON_RADIUS_M + height)[:, None]

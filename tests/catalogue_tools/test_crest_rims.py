@@ -101,6 +101,7 @@ def test_a_bad_crest_rims_field_is_one_clear_error(crest_catalogue, tmp_path):
 def test_background_labels_of_a_crest_world_stand_on_the_crest_relief_the_renderer_draws(monkeypatch):
     # Labels of craters inside bigger background craters take their height on those craters' relief: in a crest
     # world that relief is the crest-rim one (the renderer's Terrain.background_shapes), not the fresh-rim one.
+    import catalogue_tools.dem as dem
     import datagen.masks as masks
     from catalogue_tools.synthetic import BackgroundPopulation
     from stella.geometry import Camera
@@ -112,7 +113,7 @@ def test_background_labels_of_a_crest_world_stand_on_the_crest_relief_the_render
             built.append(kwargs.get("crest_rims", False))
             super().__init__(*args, **kwargs)
 
-    monkeypatch.setattr(masks, "CraterRelief", Recording)
+    monkeypatch.setattr(dem, "CraterRelief", Recording)
     camera = Camera.from_fov(256, 256, 30.0)
     position = np.array([MOON_RADIUS_M + 60000.0, 0.0, 0.0])
     R = np.column_stack([[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]])  # nadir: boresight -x
