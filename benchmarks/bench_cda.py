@@ -51,7 +51,7 @@ def build(name: str, out_dir: Path, images: int, workers: int, world: str = "leg
 
 
 def run(checkpoint: Path, out_dir: Path, images: int, workers: int, world: str = "legacy",
-        sets: tuple[str, ...] = ()) -> dict:
+        sets: tuple[str, ...] = (), evaluate_sets: tuple[str, ...] = ()) -> dict:
     import torch
 
     from stella.evaluate import evaluate, load_evaluate_config
@@ -60,11 +60,11 @@ def run(checkpoint: Path, out_dir: Path, images: int, workers: int, world: str =
 
     torch.set_num_threads(1)
     results = {"checkpoint": str(checkpoint), "images_per_set": images, "world": world, "dataset_sets": list(sets),
-               "sets": {}}
+               "evaluate_sets": list(evaluate_sets), "sets": {}}
     for name, paper in (("cresent_plus_test", "CRESENT+"), ("cresent365_test", "CRESENT-365")):
         folder = build(name, out_dir, images, workers, world, sets)
         started = time.perf_counter()
-        config = load_evaluate_config(None, [])
+        config = load_evaluate_config(None, list(evaluate_sets))
         run_dir = out_dir / f"eval_{folder.name}_{checkpoint.stem}"
         evaluation = evaluate(run_dir, str(checkpoint), config, dataset_dir=folder, workers=workers, progress=True,
                               echo=print)
@@ -110,9 +110,13 @@ def main() -> None:
     parser.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                         help="a dataset-config override for both test sets (repeatable), e.g. "
                              "catalogue.synthetic.crest_rims=true")
+    parser.add_argument("--eval-set", dest="evaluate_sets", action="append", default=[], metavar="KEY=VALUE",
+                        help="a stella evaluate config override for both runs (repeatable), e.g. "
+                             "locate.identify.completeness_margin=1.06 (default: stella evaluate's defaults)")
     parser.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "cda.json")
     args = parser.parse_args()
-    results = run(args.checkpoint, args.out_dir, args.images, args.workers, args.world, tuple(args.sets))
+    results = run(args.checkpoint, args.out_dir, args.images, args.workers, args.world, tuple(args.sets),
+                  tuple(args.evaluate_sets))
     print_table(results)
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(results, indent=2) + "\n")

@@ -21,6 +21,13 @@ highland_octaves: 4        # the moon world's relief octaves in those renders: 4
                            # was trained on; null or 6: today's moon world (docs/world.md)
 crest_rims: true           # crater sizes are the rim crests one sees (docs/world.md, "Rim crests"): the world whose
                            # renders cda_cpu_moon.pt's ellipse calibration was measured on (since 2026-12-25)
+locate:                    # STELLA-core's settings (stella.locate.LocateConfig; defaults for the rest)
+  identify:
+    completeness_margin: 1.06  # drop detections smaller than 1.06 x the catalogue's completeness limit seen from
+                               # the prior's box (default 1.0). cda_cpu_moon.pt's calibration of 2026-12-25 (second,
+                               # mask IoU > 0.3) draws craters 0.4-0.7 px larger than the one before; 1.06 drops as
+                               # many of the main job's detections as 1.0 did then (2049 against 2079 of 8307 on
+                               # its first 40 images), and 1.0 posed 62/73 images where 1.06 poses 66 (README, "Stage 8")
 prior: fixed               # or sequential: priors predicted by STELLA-OD from the earlier fixes (--prior)
 sequential:                # docs/methods.md, section 8 (the sequential prior)
   k_sigma: 3.0             # box half-width in OD sigmas ...

@@ -6,6 +6,8 @@
 #     --out runs/cal_orbit_crest --limit 80 --workers 2
 #   train calibrate --checkpoint checkpoints/cda_cpu_moon.pt --dataset runs/cal_orbit_crest --split all \
 #     --out checkpoints/cda_cpu_moon.pt --workers 2
+# with train calibrate's default gate, mask IoU > 0.3, since the second change of 2026-12-25 (--match-iou 0.5 gives
+# the calibration shipped before it, a -2.387 px against -2.895).
 # What follows is the history of the calibrations before it.
 # Calibration renders of the moon world for `train calibrate` in the mission's own geometry: 80 images of
 # configs/moon_calibration_orbit_poses.yaml (CRESENT-365's orbit design 30 days on), rendered as `stella

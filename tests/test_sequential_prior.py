@@ -18,7 +18,6 @@ import pytest
 import stella.sequential as sq
 from stella.cli_support import run_app
 from stella.io.readers import read_camera
-from stella.locate import LocateConfig
 from stella.od.api import ODConfig
 from stella.types import PosePrior, failed_estimate
 
@@ -166,7 +165,7 @@ def test_a_killed_sequential_run_resumes_from_its_progress_file_to_the_same_prio
     files = _files(run)
     items = sq._inputs_in_time_order(files["detections_path"], files["priors_path"], files["epochs_path"])[:9]
     camera = read_camera(files["camera_path"])
-    args = (items, files["catalogue_path"], camera, LocateConfig(), ODConfig(),
+    args = (items, files["catalogue_path"], camera, config.locate, ODConfig(),  # the run's own locate settings
             sq.SequentialSettings(min_fixes=6), "core-6", tmp_path / "partial.json", {"k": 1})
     seen: list[int] = []
 

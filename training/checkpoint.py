@@ -299,6 +299,8 @@ def _check_ellipse_bias(path, bias: Any) -> None:
             _check_number(path, f"ellipse_bias.{key}", bias[key], -limit, limit)
     if "threshold" in bias:
         _check_number(path, "ellipse_bias.threshold", bias["threshold"], 0.0, 1.0)
+    if "match_iou" in bias:
+        _check_number(path, "ellipse_bias.match_iou", bias["match_iou"], 0.0, 1.0)
     for key in ("true_positives", "images"):
         if key in bias:
             _check_count(path, f"ellipse_bias.{key}", bias[key])
@@ -926,7 +928,8 @@ def _calibration_text(checkpoint: dict[str, Any]) -> str:
     values = ", ".join(f"{k[0]} {bias.get(k, 0.0):+.3f}" for k in ELLIPSE_BIAS_FIELDS)
     of = {"catalogue": " of catalogue craters", "all": " (catalogue and background craters)"}.get(bias.get("labels"), "")
     text = (f"{values} px subtracted (median error of {bias.get('true_positives')} true positives{of} on "
-            f"`{bias.get('dataset')}`, split {bias.get('split')}, at threshold {bias.get('threshold', float('nan')):.2f})")
+            f"`{bias.get('dataset')}`, split {bias.get('split')}, at threshold {bias.get('threshold', float('nan')):.2f}"
+            f"{', mask IoU > %g' % bias['match_iou'] if 'match_iou' in bias else ''})")
     table = bias.get("by_solar_angle")
     if table:
         edges = table["edges_deg"]

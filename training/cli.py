@@ -30,7 +30,7 @@ from training.adapt import adapt_checkpoint, image_files, load_adapt_config
 from training.checkpoint import export_with_card
 from training.config import load_train_config
 from training.data import dataset_inputs
-from training.evaluation import calibrate_checkpoint, evaluate_checkpoint, format_table3
+from training.evaluation import CALIBRATION_MATCH_IOU, calibrate_checkpoint, evaluate_checkpoint, format_table3
 from training.train import train_cda
 
 app = typer.Typer(help="Train the crater detection algorithm (Mask R-CNN, MobileNetV2 backbone).",
@@ -125,6 +125,10 @@ def calibrate_command(
     limit: Optional[int] = typer.Option(None, "--limit", help="At most this many images of the split."),
     labels: str = typer.Option("catalogue", "--labels", help="catalogue: true positives of catalogue craters only "
                                "(the craters navigation matches); all: background craters too."),
+    match_iou: float = typer.Option(CALIBRATION_MATCH_IOU, "--match-iou",
+                                    help="The mask IoU a measured true positive must exceed (below the F1 tables' "
+                                         "0.5: that gate keeps only masks over 0.71 of their crater, so the median "
+                                         "would understate a shrunk detector's bias)."),
     device: str = device_option(),
     workers: int = workers_option(),
     executor: str = executor_option(),
@@ -141,9 +145,10 @@ def calibrate_command(
     check_output_outside_inputs(out, inputs, flag="--out")
     bias = calibrate_checkpoint(checkpoint, dataset, out, split=split, limit=limit, device=device,
                                 progress=progress, workers=workers, executor=executor, ray_address=ray_address,
-                                labels=labels)
+                                labels=labels, match_iou=match_iou)
     of = " of catalogue craters" if labels == "catalogue" else ""
-    typer.echo(f"ellipse bias over {bias['true_positives']} true positives{of} of {bias['images']} images: "
+    typer.echo(f"ellipse bias over {bias['true_positives']} true positives{of} (mask IoU > {bias['match_iou']:g}) "
+               f"of {bias['images']} images: "
                + ", ".join(f"{k} {bias[k]:+.3f}" for k in ("x_px", "y_px", "a_px", "b_px"))
                + f" px; stella detect subtracts it -> {out}")
     for name, edges_key, line in (

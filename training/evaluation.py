@@ -42,7 +42,7 @@ from training.checkpoint import (
     validate_checkpoint,
 )
 from training.data import annotations_by_image, ground_truth_rles, load_image, read_grey_image, shown_annotations
-from training.engine import SweepAccumulator, match_image
+from training.engine import SweepAccumulator, greedy_match, match_image
 from training.inference import predict, predicted_ellipse, prediction_to_ellipses, sun_in_images
 from training.tiles import TileSettings, detect_coarser_levels, merge_pyramid_levels
 from training.train import pick_validation_ids
@@ -63,6 +63,15 @@ CALIBRATION_SIZE_EDGES_PX = (4.0, 6.0, 9.0, 13.5, 20.25, 30.4, 45.6, 68.3, 102.5
 #: A size bin of the calibration needs this many true positives; fewer leave it at zero.
 MIN_SIZE_BIN_TRUE_POSITIVES = 50
 DEFAULT_THRESHOLDS = tuple(round(0.05 * k, 2) for k in range(1, 20))
+#: The mask IoU a true positive must exceed (the paper's Table 3 and every F1 here).
+MATCH_IOU = 0.5
+#: The mask IoU of the true positives a calibration measures (``train calibrate --match-iou``).
+#: Lower than ``MATCH_IOU`` because that gate censors the very error it measures: a mask at scale
+#: s of its crater has IoU s^2 at best, so IoU > 0.5 keeps only masks larger than 0.71 of their
+#: craters, and the median of what it keeps understates the bias of a detector that draws craters
+#: small. The shipped moon detector on 80 crest-world orbit renders (catalogue craters): a bias
+#: -2.387 px from 3,382 true positives at IoU > 0.5, -2.895 px from 4,754 at IoU > 0.3.
+CALIBRATION_MATCH_IOU = 0.3
 
 
 def _angle_error(theta_a: float, theta_b: float) -> float:
@@ -83,10 +92,11 @@ _WORKER: dict = {}
 
 
 def _init_evaluator(checkpoint: str, dataset_dir: str, device: str, threads: int | None,
-                    tiling: tuple | None = None) -> None:
+                    tiling: tuple | None = None, samples_iou: float = MATCH_IOU) -> None:
     """Runner ``init``: the detector and the dataset's annotations, once per worker (``tiling``: the
     image pyramid the detections of a ``detection_plan`` come from, a
-    :class:`training.tiles.TileSettings` as a tuple)."""
+    :class:`training.tiles.TileSettings` as a tuple; ``samples_iou``: the mask IoU of the second,
+    looser matching whose true positives are the ellipse-error samples, :func:`evaluate_checkpoint`)."""
 
     if threads is not None:
         torch.set_num_threads(int(threads))
@@ -95,7 +105,7 @@ def _init_evaluator(checkpoint: str, dataset_dir: str, device: str, threads: int
     data = checkpoint_config(ckpt, checkpoint).data  # scored on the labels its training kept
     _WORKER.update(model=model, device=device, dataset=dataset, annotations=annotations_by_image(dataset),
                    label_filter=(data.min_label_contrast, data.label_contrast_below_px),
-                   tiling=None if tiling is None else TileSettings(*tiling))
+                   tiling=None if tiling is None else TileSettings(*tiling), samples_iou=float(samples_iou))
 
 
 def _evaluate_image(image_id: int) -> dict:
@@ -138,17 +148,21 @@ def _evaluate_prediction(image_id: int):
     t0 = time.perf_counter()
     prediction = predict(_WORKER["model"], [image], device=_WORKER["device"])[0]
     seconds = time.perf_counter() - t0
-    _, matched = match_image(prediction, rles, 0.5)
+    iou, matched = match_image(prediction, rles, MATCH_IOU)
+    samples_iou = _WORKER.get("samples_iou", MATCH_IOU)
+    # The ellipse-error samples' own matching (train calibrate's --match-iou), from the same IoUs.
+    sampled = matched if samples_iou == MATCH_IOU else greedy_match(iou, samples_iou)
     gt_ell = np.array([[a["ellipse"][k] for k in ("x_px", "y_px", "a_px", "b_px", "theta_rad")]
                        if "ellipse" in a else [np.nan] * 5 for a in anns]).reshape(-1, 5)
     # Ellipses of the matched predictions (fitted once; the threshold is applied later).
     fits = np.full((prediction.scores.size, 5), np.nan)
-    for d in np.flatnonzero(matched >= 0):
+    for d in np.flatnonzero((matched >= 0) | (sampled >= 0)):
         fit = predicted_ellipse(prediction.mask_probs[d], prediction.boxes[d], prediction.image_size)
         if fit is not None:
             fits[d] = fit
     in_catalogue = np.array([bool(a.get("in_catalogue", True)) for a in anns], dtype=bool)
-    return {"image_id": int(image_id), "scores": prediction.scores, "matched": matched, "gt": gt_ell,
+    return {"image_id": int(image_id), "scores": prediction.scores, "matched": matched, "sampled": sampled,
+            "gt": gt_ell,
             "in_catalogue": in_catalogue, "fits": fits, "n_gt": len(rles), "seconds": seconds}, prediction
 
 
@@ -157,7 +171,8 @@ def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: 
                         device: str = "cpu", progress: bool = True, thresholds=DEFAULT_THRESHOLDS,
                         workers: int = 1, executor: str = "process", ray_address: str | None = None,
                         threads: int | None = 1, samples: list | None = None, samples_catalogue_only: bool = False,
-                        detection_plan: Any = None, detections: list | None = None) -> dict:
+                        samples_iou: float = MATCH_IOU, detection_plan: Any = None,
+                        detections: list | None = None) -> dict:
     """Evaluate a detector checkpoint on a dataset split; returns (and writes) the report dict.
 
     The driver of the steps: the network over the split (:func:`_network_records` or, with a
@@ -200,6 +215,9 @@ def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: 
     samples_catalogue_only : bool
         ``samples`` only of true positives whose label is a catalogue crater (``in_catalogue``;
         a label without the key counts as one).
+    samples_iou : float
+        The mask IoU the true positives of ``samples`` must exceed, a matching of their own
+        (``CALIBRATION_MATCH_IOU`` is why it can be lower); every table stays at ``MATCH_IOU``.
     detection_plan : optional
         A detection run laid out by :func:`stella.detect.plan_detection` for exactly the images
         this evaluates (``tasks``, ``key``, ``chunk_dir``, ``threshold``): the same network runs
@@ -226,7 +244,8 @@ def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: 
     # (ux, uy, solar angle deg) per image; none in a folder without poses (datagen merge)
     sun = sun_in_images(dataset.poses) if dataset.path("poses.parquet").is_file() else {}
     init_args = (str(checkpoint), str(dataset.root), device, threads,
-                 None if detection_plan is None or detection_plan.tiling is None else detection_plan.tiling.as_tuple())
+                 None if detection_plan is None or detection_plan.tiling is None else detection_plan.tiling.as_tuple(),
+                 float(samples_iou))
     runner = {"workers": workers, "executor": executor, "ray_address": ray_address}
     if detection_plan is None:
         records = _network_records(ids, init_args, runner, progress)
@@ -248,8 +267,9 @@ def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: 
     report["recall_by_size"] = _recall_by_size(records, t)
     errors, raw_rows = _true_positive_errors(records, t, ckpt, sun)
     if samples is not None:
-        samples.extend(_true_positive_errors(records, t, ckpt, sun, catalogue_only=True)[1]
-                       if samples_catalogue_only else raw_rows)
+        samples.extend(raw_rows if not samples_catalogue_only and samples_iou == MATCH_IOU else
+                       _true_positive_errors(records, t, ckpt, sun, catalogue_only=samples_catalogue_only,
+                                             matches="sampled")[1])
     bias_raw = _ellipse_bias_raw(raw_rows)
     if bias_raw is not None:
         report["ellipse_bias_raw_px"] = bias_raw
@@ -360,28 +380,31 @@ def _recall_by_size(records: list[dict], t: float) -> list[dict]:
 
 
 def _true_positive_errors(records: list[dict], t: float, ckpt: dict, sun: dict,
-                          catalogue_only: bool = False) -> tuple[list, list]:
-    """The ellipse errors of the true positives at threshold ``t``: rows ``[centre, da, db, angle, a, dx, dy]``
-    of the fits as ``stella detect`` writes them (calibrated), and rows ``[dx, dy, da, db, ux, uy, solar, a]``
-    of the uncorrected fits (px, rad, deg; ``a`` the fit's semi-major axis); ``catalogue_only``: of catalogue
-    craters' labels only."""
+                          catalogue_only: bool = False, matches: str = "matched") -> tuple[list, list]:
+    """The ellipse errors of the true positives at threshold ``t``: rows ``[centre, da, db, angle, a, dx, dy,
+    fit b/a, label b/a]`` of the fits as ``stella detect`` writes them (calibrated), and rows
+    ``[dx, dy, da, db, ux, uy, solar, a]`` of the uncorrected fits (px, rad, deg; ``a`` the fit's semi-major
+    axis); ``catalogue_only``: of catalogue craters' labels only; ``matches``: the records' matching that
+    makes a true positive (``matched``, IoU > ``MATCH_IOU``, or ``sampled``, the samples' own gate)."""
     errors, raw_rows = [], []
     for rec in records:
-        _, tp_mask = _at_threshold(rec, t)
+        matched = rec.get(matches, rec["matched"])
+        scores = np.asarray(rec["scores"])
+        tp_mask = (scores >= t) & (matched >= 0)
         image_sun = sun.get(rec["image_id"])
         offsets = image_offsets(ckpt, image_sun)
         in_catalogue = rec.get("in_catalogue")
         for d in np.flatnonzero(tp_mask):
-            if catalogue_only and in_catalogue is not None and not in_catalogue[rec["matched"][d]]:
+            if catalogue_only and in_catalogue is not None and not in_catalogue[matched[d]]:
                 continue
-            raw, gt = rec["fits"][d], rec["gt"][rec["matched"][d]]
+            raw, gt = rec["fits"][d], rec["gt"][matched[d]]
             if np.isfinite(raw).all() and np.isfinite(gt).all():
                 raw_rows.append([*(raw[:4] - gt[:4]), *(image_sun if image_sun is not None else (np.nan,) * 3),
                                  raw[2]])
                 fit = apply_ellipse_bias(raw[None], offsets)[0]  # as stella detect writes it
                 errors.append([math.hypot(fit[0] - gt[0], fit[1] - gt[1]), fit[2] - gt[2], fit[3] - gt[3],
                                _angle_error(fit[4], gt[4]) if gt[2] / gt[3] > 1.2 else np.nan, gt[2],
-                               fit[0] - gt[0], fit[1] - gt[1]])
+                               fit[0] - gt[0], fit[1] - gt[1], fit[3] / fit[2], gt[3] / gt[2]])
     return errors, raw_rows
 
 
@@ -405,7 +428,7 @@ def _error_stats(values: np.ndarray) -> dict:
 
 def _ellipse_quality(errors: list, ckpt: dict) -> dict | None:
     """Statistics of the true positives' ellipse errors (:func:`_true_positive_errors`; None without any)."""
-    err = np.array(errors).reshape(-1, 7)
+    err = np.array(errors).reshape(-1, 9)
     if not err.shape[0]:
         return None
     return {
@@ -416,6 +439,8 @@ def _ellipse_quality(errors: list, ckpt: dict) -> dict | None:
         "b_error_px": _error_stats(err[:, 2]),
         "abs_a_error_px": _error_stats(np.abs(err[:, 1])), "abs_b_error_px": _error_stats(np.abs(err[:, 2])),
         "angle_error_deg (a/b > 1.2)": _error_stats(np.degrees(err[:, 3])),
+        # How elongated the fits are against their labels (a detector that rounds its ellipses shows it here).
+        "axis_ratio_fit": _error_stats(err[:, 7]), "axis_ratio_label": _error_stats(err[:, 8]),
     }
 
 
@@ -437,12 +462,13 @@ def _write_report(report: dict, out: Path, checkpoint: str | Path, dataset: Data
 def calibrate_checkpoint(checkpoint: str | Path, dataset_dirs: str | Path | Sequence[str | Path], out: str | Path,
                          split: str = "val", limit: int | None = None, device: str = "cpu", progress: bool = True,
                          workers: int = 1, executor: str = "process", ray_address: str | None = None,
-                         min_true_positives: int = 50, labels: str = "catalogue") -> dict:
+                         min_true_positives: int = 50, labels: str = "catalogue",
+                         match_iou: float = CALIBRATION_MATCH_IOU) -> dict:
     """Measure a detector's ellipse bias on calibration images and write the checkpoint with it.
 
     The constant part is the median error (fitted minus true, px) of the x, y, a and b of the
-    true positives at the checkpoint's threshold, the fits taken without any earlier
-    calibration. Where the images have a Sun (poses with ``sun_*`` and ``solar_angle_deg``),
+    true positives at the checkpoint's threshold (mask IoU above ``match_iou``), the fits taken
+    without any earlier calibration. Where the images have a Sun (poses with ``sun_*`` and ``solar_angle_deg``),
     what is left is also binned by solar angle (``SOLAR_BINS_DEG``): the median centre error
     along and across the Sun's direction in the image and the median axis errors, for bins of
     at least ``MIN_BIN_TRUE_POSITIVES`` craters (others 0). ``stella detect`` subtracts the
@@ -478,12 +504,15 @@ def calibrate_checkpoint(checkpoint: str | Path, dataset_dirs: str | Path | Sequ
         craters is no calibration).
     labels : str
         ``catalogue`` (true positives of catalogue craters' labels only) or ``all``.
+    match_iou : float
+        The mask IoU a calibration sample must exceed, in (0, 0.95] (``CALIBRATION_MATCH_IOU``:
+        why it is below the ``MATCH_IOU`` of the F1 tables).
 
     Returns
     -------
     dict
         the ``ellipse_bias`` stored: ``x_px, y_px, a_px, b_px``, ``true_positives``,
-        ``images``, ``dataset`` (the folders, comma-separated), ``split``, ``labels``, ``threshold`` and,
+        ``images``, ``dataset`` (the folders, comma-separated), ``split``, ``labels``, ``match_iou``, ``threshold`` and,
         when the images have a Sun, ``by_solar_angle`` (``edges_deg``, ``along_sun_px``,
         ``across_sun_px``, ``a_px``, ``b_px``, ``true_positives``, one value per bin) and, when
         a size bin has enough craters, ``by_size`` (:func:`_size_table`).
@@ -491,6 +520,8 @@ def calibrate_checkpoint(checkpoint: str | Path, dataset_dirs: str | Path | Sequ
     folders = [Path(dataset_dirs)] if isinstance(dataset_dirs, (str, Path)) else [Path(d) for d in dataset_dirs]
     if labels not in ("catalogue", "all"):
         raise InputError(f"--labels, {labels!r}: must be catalogue or all")
+    if not (isinstance(match_iou, (int, float)) and 0.0 < float(match_iou) <= 0.95):
+        raise InputError(f"--match-iou, {match_iou!r}: must be a mask IoU in (0, 0.95]")
     ckpt = load_checkpoint(checkpoint)
     threshold = float(ckpt["threshold"])
     check_calibration_datasets(folders, split)
@@ -503,18 +534,19 @@ def calibrate_checkpoint(checkpoint: str | Path, dataset_dirs: str | Path | Sequ
         report = evaluate_checkpoint(checkpoint, folder, split=split, threshold=threshold, limit=limit,
                                      device=device, progress=progress, workers=workers, executor=executor,
                                      ray_address=ray_address, samples=rows,
-                                     samples_catalogue_only=labels == "catalogue")
+                                     samples_catalogue_only=labels == "catalogue", samples_iou=float(match_iou))
         images += report["images"]
     names = ", ".join(str(f) for f in folders)
     samples = np.array(rows, dtype=float).reshape(-1, 8)
     if samples.shape[0] < min_true_positives:
         raise InputError(f"{names}: split '{split}' gives {samples.shape[0]} true positives"
                          f"{' of catalogue craters' if labels == 'catalogue' else ''} at threshold "
-                         f"{threshold:.2f}; a calibration needs at least {min_true_positives}")
+                         f"{threshold:.2f} and mask IoU > {float(match_iou):g}; a calibration needs at least "
+                         f"{min_true_positives}")
     constant = np.median(samples[:, :4], axis=0)
     bias: dict[str, Any] = {**{k: float(v) for k, v in zip(ELLIPSE_BIAS_FIELDS, constant)},
                             "true_positives": int(samples.shape[0]), "images": images, "dataset": names,
-                            "split": split, "labels": labels, "threshold": threshold}
+                            "split": split, "labels": labels, "match_iou": float(match_iou), "threshold": threshold}
     table = _solar_angle_table(samples, constant)
     if table is not None:
         bias["by_solar_angle"] = table
@@ -689,4 +721,10 @@ def format_table3(report: dict) -> str:
     if report.get("min_label_contrast"):
         lines.append(f"labels: those the images show (contrast >= {report['min_label_contrast']:g}, the checkpoint's "
                      "training filter)")
+    quality = report.get("ellipse_quality")
+    if quality and quality.get("axis_ratio_fit"):
+        lines.append(f"ellipses of the {quality['true_positives']} true positives (medians): centre error "
+                     f"{quality['centre_error_px']['median']:.2f} px, a {quality['a_error_px']['median']:+.2f} px, "
+                     f"b {quality['b_error_px']['median']:+.2f} px, b/a {quality['axis_ratio_fit']['median']:.3f} "
+                     f"against the labels' {quality['axis_ratio_label']['median']:.3f}")
     return "\n".join(lines)

@@ -30,11 +30,13 @@ def test_calibrate_stores_the_median_error_and_the_calibrated_fits_have_none(smo
                                 threshold=load_checkpoint(smoke_run / "best.pt")["threshold"])
     raw = plain["ellipse_bias_raw_px"]
     out = tmp_path / "calibrated.pt"
+    # At the tables' own gate (IoU > 0.5) the samples are evaluate's true positives.
     bias = calibrate_checkpoint(smoke_run / "best.pt", smoke_dataset, out, split="all", progress=False,
-                                min_true_positives=1)
+                                min_true_positives=1, match_iou=0.5)
     for k in ("x_px", "y_px", "a_px", "b_px"):
         assert bias[k] == pytest.approx(raw[k], abs=1e-12)
     assert bias["true_positives"] == raw["true_positives"] > 0
+    assert bias["match_iou"] == 0.5
     stored = load_checkpoint(out)
     np.testing.assert_allclose(ellipse_bias(stored), [raw[k] for k in ("x_px", "y_px", "a_px", "b_px")])
     # The same fits with the median subtracted: their median error is zero.
@@ -205,4 +207,44 @@ def test_calibrate_says_which_labels_it_measured_and_refuses_others(smoke_run, s
     with pytest.raises(InputError, match="--labels, 'some': must be catalogue or all"):
         calibrate_checkpoint(smoke_run / "best.pt", smoke_dataset, tmp_path / "d.pt", split="all", progress=False,
                              labels="some")
+    assert not (tmp_path / "d.pt").exists()
+
+
+def test_a_censoring_gate_understates_a_shrunk_detectors_bias_and_the_looser_gate_measures_it():
+    """Masks at scale s of concentric circular labels have IoU s^2: IoU > 0.5 keeps only s > 0.71, so a detector
+    whose masks are 0.72 of their craters on median looks almost unbiased there; the calibration's gate of 0.3
+    (train calibrate's default) keeps nearly all of them and its median finds the shrinkage."""
+    from training.engine import greedy_match
+    from training.evaluation import CALIBRATION_MATCH_IOU, MATCH_IOU, _true_positive_errors
+
+    rng = np.random.default_rng(3)
+    n = 400
+    radius = rng.uniform(5.0, 15.0, n)
+    scale = rng.normal(0.72, 0.08, n)
+    gt = np.column_stack([np.arange(n) * 100.0, np.zeros(n), radius, radius, np.zeros(n)])
+    fits = gt.copy()
+    fits[:, 2:4] *= scale[:, None]
+    iou = np.zeros((n, n))
+    iou[np.arange(n), np.arange(n)] = np.minimum(scale, 1 / scale) ** 2  # each detection lies on its own crater
+    record = {"image_id": 1, "scores": np.linspace(0.99, 0.9, n), "gt": gt, "fits": fits,
+              "matched": greedy_match(iou, MATCH_IOU), "sampled": greedy_match(iou, CALIBRATION_MATCH_IOU)}
+    tight = np.array(_true_positive_errors([record], 0.5, {}, {})[1])
+    loose = np.array(_true_positive_errors([record], 0.5, {}, {}, matches="sampled")[1])
+    true_median = np.median(fits[:, 2] - gt[:, 2])
+    assert len(loose) > 0.95 * n and len(tight) < 0.65 * n
+    assert abs(np.median(loose[:, 2]) - true_median) < 0.1
+    assert np.median(tight[:, 2]) - true_median > 0.3  # the censored median understates the shrinkage
+
+
+def test_calibrate_keeps_its_gate_and_refuses_a_gate_that_is_no_iou(smoke_run, smoke_dataset, tmp_path):
+    loose = calibrate_checkpoint(smoke_run / "best.pt", smoke_dataset, tmp_path / "c.pt", split="all",
+                                 progress=False, min_true_positives=1, labels="all")
+    tight = calibrate_checkpoint(smoke_run / "best.pt", smoke_dataset, tmp_path / "t.pt", split="all",
+                                 progress=False, min_true_positives=1, labels="all", match_iou=0.5)
+    assert loose["match_iou"] == 0.3 and load_checkpoint(tmp_path / "c.pt")["ellipse_bias"]["match_iou"] == 0.3
+    assert loose["true_positives"] >= tight["true_positives"]
+    for bad in (0.0, 1.2, "x"):
+        with pytest.raises(InputError, match=r"--match-iou, .*: must be a mask IoU in \(0, 0.95\]"):
+            calibrate_checkpoint(smoke_run / "best.pt", smoke_dataset, tmp_path / "d.pt", split="all",
+                                 progress=False, match_iou=bad)
     assert not (tmp_path / "d.pt").exists()

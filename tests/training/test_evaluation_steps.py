@@ -88,9 +88,10 @@ def test_the_true_positive_errors_and_the_ellipse_quality():
                                      [1.0, 0.0, 0.5, 0.0, 0.0, 1.0, 40.0, 8.5]])
     first, second = errors
     assert first[:3] == pytest.approx([math.hypot(2.0, 4.0), 1.0, -0.5]) and first[3] == pytest.approx(0.1)
-    assert first[4:] == [20.0, 2.0, 4.0]
+    assert first[4:7] == [20.0, 2.0, 4.0]
+    assert first[7:] == pytest.approx([9.5 / 21.0, 0.5])  # fit b/a, label b/a
     assert math.isnan(second[3])  # a/b = 8/7 < 1.2: no angle error
-    assert second[0] == 0.0 and second[5:] == [0.0, 0.0]
+    assert second[0] == 0.0 and second[5:7] == [0.0, 0.0]
     bias = evaluation._ellipse_bias_raw(raw)
     assert bias == {"x_px": 2.0, "y_px": 2.0, "a_px": 0.75, "b_px": -0.25, "true_positives": 2}
     quality = evaluation._ellipse_quality(errors, ckpt)
@@ -98,6 +99,14 @@ def test_the_true_positive_errors_and_the_ellipse_quality():
     assert quality["calibration_px"] == {"x_px": 1.0, "y_px": 0.0, "a_px": 0.0, "b_px": 0.0}
     assert quality["x_error_px"] == {"median": 1.0, "p90": pytest.approx(1.8), "mean": 1.0}
     assert quality["angle_error_deg (a/b > 1.2)"]["median"] == pytest.approx(math.degrees(0.1))
+    assert quality["axis_ratio_fit"]["median"] == pytest.approx((9.5 / 21.0 + 7.0 / 8.5) / 2)
+    assert quality["axis_ratio_label"]["median"] == pytest.approx((0.5 + 7.0 / 8.0) / 2)
+    report = {"table3": {"precision": 0.5, "recall": 0.4, "f1": 0.44, "detections_per_image": 3.0,
+                         "true_positives_per_image": 2.0}, "threshold": 0.5, "threshold_source": "given",
+              "images": 1, "seconds_per_image": 0.1, "ellipse_quality": quality}
+    assert ("b/a %.3f against the labels' %.3f" % (quality["axis_ratio_fit"]["median"],
+                                                    quality["axis_ratio_label"]["median"])
+            in evaluation.format_table3(report))
     assert evaluation._ellipse_bias_raw([]) is None and evaluation._ellipse_quality([], ckpt) is None
 
 
