@@ -61,10 +61,10 @@ def run(checkpoint: Path, out_dir: Path, images: int, workers: int, world: str =
     torch.set_num_threads(1)
     results = {"checkpoint": str(checkpoint), "images_per_set": images, "world": world, "dataset_sets": list(sets),
                "evaluate_sets": list(evaluate_sets), "sets": {}}
+    config = load_evaluate_config(None, list(evaluate_sets))  # a bad --eval-set fails before any rendering
     for name, paper in (("cresent_plus_test", "CRESENT+"), ("cresent365_test", "CRESENT-365")):
         folder = build(name, out_dir, images, workers, world, sets)
         started = time.perf_counter()
-        config = load_evaluate_config(None, list(evaluate_sets))
         run_dir = out_dir / f"eval_{folder.name}_{checkpoint.stem}"
         evaluation = evaluate(run_dir, str(checkpoint), config, dataset_dir=folder, workers=workers, progress=True,
                               echo=print)

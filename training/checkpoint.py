@@ -299,8 +299,9 @@ def _check_ellipse_bias(path, bias: Any) -> None:
             _check_number(path, f"ellipse_bias.{key}", bias[key], -limit, limit)
     if "threshold" in bias:
         _check_number(path, "ellipse_bias.threshold", bias["threshold"], 0.0, 1.0)
-    if "match_iou" in bias:
-        _check_number(path, "ellipse_bias.match_iou", bias["match_iou"], 0.0, 1.0)
+    if "match_iou" in bias:  # train calibrate's --match-iou, in (0, 0.95]
+        if _check_number(path, "ellipse_bias.match_iou", bias["match_iou"], 0.0, 0.95) <= 0.0:
+            raise _bad(path, "ellipse_bias.match_iou", bias["match_iou"], "must be above 0")
     for key in ("true_positives", "images"):
         if key in bias:
             _check_count(path, f"ellipse_bias.{key}", bias[key])

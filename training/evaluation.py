@@ -7,15 +7,16 @@ recall by crater-size bin; and the ellipse quality of the true positives (centre
 errors of the fitted ellipse against the ground-truth ellipse), since navigation consumes
 ellipses, not masks. A precision-recall plot is written beside the JSON.
 
-``train calibrate`` (:func:`calibrate_checkpoint`): the same matching on calibration images, the
-median errors of the true positives' ellipses stored in the checkpoint for ``stella detect`` to
-subtract.
+``train calibrate`` (:func:`calibrate_checkpoint`): the same network run on calibration images, its
+true positives matched again at a looser mask IoU (``CALIBRATION_MATCH_IOU``), the median errors of
+their ellipses stored in the checkpoint for ``stella detect`` to subtract.
 """
 
 from __future__ import annotations
 
 import io
 import math
+import numbers
 import os
 import time
 from pathlib import Path
@@ -208,8 +209,8 @@ def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: 
     threads : int, optional
         Torch threads per worker (None: torch's default).
     samples : list, optional
-        if a list, it is extended with one row per true positive at the threshold,
-        ``[dx, dy, da, db, ux, uy, solar_deg, a_px]``: the uncorrected fit's errors (px), its image's
+        if a list, it is extended with one row per true positive at the threshold and mask IoU >
+        ``samples_iou``, ``[dx, dy, da, db, ux, uy, solar_deg, a_px]``: the uncorrected fit's errors (px), its image's
         Sun (:func:`training.inference.sun_in_images`) and its semi-major axis (px), what
         :func:`calibrate_checkpoint` fits.
     samples_catalogue_only : bool
@@ -297,6 +298,8 @@ def _planned_records(plan: Any, dataset: Dataset, ids: Sequence[int], init_args:
     if planned != [int(i) for i in ids]:
         raise ValueError(f"the detection plan covers images {planned[:5]}..., the evaluation {list(ids)[:5]}...")
     key = {**plan.key, "evaluate": sha256_file(dataset.annotations_path)}
+    if init_args[5] != MATCH_IOU:  # records matched for samples at another IoU are other records
+        key["samples_iou"] = init_args[5]
     both = run_items(plan.tasks, _evaluate_and_detect_image, init=_init_evaluator, init_args=init_args,
                      chunk_size=plan.chunk_size, chunk_dir=plan.chunk_dir, key=key,
                      progress="detect" if progress else None, unit="image", **runner)
@@ -386,9 +389,11 @@ def _true_positive_errors(records: list[dict], t: float, ckpt: dict, sun: dict,
     ``[dx, dy, da, db, ux, uy, solar, a]`` of the uncorrected fits (px, rad, deg; ``a`` the fit's semi-major
     axis); ``catalogue_only``: of catalogue craters' labels only; ``matches``: the records' matching that
     makes a true positive (``matched``, IoU > ``MATCH_IOU``, or ``sampled``, the samples' own gate)."""
+    if matches not in ("matched", "sampled"):
+        raise ValueError(f"matches must be 'matched' or 'sampled', not {matches!r}")
     errors, raw_rows = [], []
     for rec in records:
-        matched = rec.get(matches, rec["matched"])
+        matched = rec[matches]  # a record without its "sampled" matching is an error, not the 0.5 one
         scores = np.asarray(rec["scores"])
         tp_mask = (scores >= t) & (matched >= 0)
         image_sun = sun.get(rec["image_id"])
@@ -520,7 +525,8 @@ def calibrate_checkpoint(checkpoint: str | Path, dataset_dirs: str | Path | Sequ
     folders = [Path(dataset_dirs)] if isinstance(dataset_dirs, (str, Path)) else [Path(d) for d in dataset_dirs]
     if labels not in ("catalogue", "all"):
         raise InputError(f"--labels, {labels!r}: must be catalogue or all")
-    if not (isinstance(match_iou, (int, float)) and 0.0 < float(match_iou) <= 0.95):
+    if not (isinstance(match_iou, numbers.Real) and not isinstance(match_iou, bool)
+            and 0.0 < float(match_iou) <= 0.95):
         raise InputError(f"--match-iou, {match_iou!r}: must be a mask IoU in (0, 0.95]")
     ckpt = load_checkpoint(checkpoint)
     threshold = float(ckpt["threshold"])

@@ -149,6 +149,8 @@ BAD = [
                                     f"[-{MAX_ELLIPSE_BIAS_PX:g}, {MAX_ELLIPSE_BIAS_PX:g}]"),
     ("bias-text", bias(y_px="0.1"), "field 'ellipse_bias.y_px', value '0.1': expected a number"),
     ("bias-threshold-text", bias(threshold="high"), "field 'ellipse_bias.threshold', value 'high': expected a number"),
+    ("bias-match-iou-zero", bias(match_iou=0.0), "field 'ellipse_bias.match_iou', value 0.0: must be above 0"),
+    ("bias-match-iou-one", bias(match_iou=1.0), "field 'ellipse_bias.match_iou', value 1.0: must lie in [0, 0.95]"),
     ("sun-table-short", sun_table(along_sun_px=[0.0] * 5),
      "field 'ellipse_bias.by_solar_angle.along_sun_px', value a list of 5: expected one value per solar-angle bin (6)"),
     ("sun-table-nan", sun_table(a_px=[0.0, 0.0, NAN, 0.0, 0.0, 0.0]),

@@ -107,6 +107,10 @@ def test_the_true_positive_errors_and_the_ellipse_quality():
     assert ("b/a %.3f against the labels' %.3f" % (quality["axis_ratio_fit"]["median"],
                                                     quality["axis_ratio_label"]["median"])
             in evaluation.format_table3(report))
+    with pytest.raises(KeyError):  # a record without the samples' own matching is not read as the 0.5 one
+        evaluation._true_positive_errors([rec], 0.5, ckpt, {}, matches="sampled")
+    with pytest.raises(ValueError, match="matches must be 'matched' or 'sampled'"):
+        evaluation._true_positive_errors([rec], 0.5, ckpt, {}, matches="sampeld")
     assert evaluation._ellipse_bias_raw([]) is None and evaluation._ellipse_quality([], ckpt) is None
 
 
