@@ -251,7 +251,8 @@ def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: 
     if detection_plan is None:
         records = _network_records(ids, init_args, runner, progress)
     else:
-        records = _planned_records(detection_plan, dataset, ids, init_args, runner, progress, detections)
+        records = _planned_records(detection_plan, dataset, ids, init_args, runner, progress, detections,
+                                   float(samples_iou))
         threshold = detection_plan.threshold
     accumulator, infer_s = _accumulate_sweep(records, sun, thresholds)
     if not records:
@@ -292,14 +293,14 @@ def _network_records(ids: Sequence[int], init_args: tuple, runner: dict, progres
 
 
 def _planned_records(plan: Any, dataset: Dataset, ids: Sequence[int], init_args: tuple, runner: dict,
-                     progress: bool, detections: list | None) -> list[dict]:
+                     progress: bool, detections: list | None, samples_iou: float = MATCH_IOU) -> list[dict]:
     """The network over the split as a resumable detection run (``plan``): the records, ``detections`` extended."""
     planned = [int(task[0]) for task in plan.tasks]
     if planned != [int(i) for i in ids]:
         raise ValueError(f"the detection plan covers images {planned[:5]}..., the evaluation {list(ids)[:5]}...")
     key = {**plan.key, "evaluate": sha256_file(dataset.annotations_path)}
-    if init_args[5] != MATCH_IOU:  # records matched for samples at another IoU are other records
-        key["samples_iou"] = init_args[5]
+    if samples_iou != MATCH_IOU:  # records matched for samples at another IoU are other records
+        key["samples_iou"] = samples_iou
     both = run_items(plan.tasks, _evaluate_and_detect_image, init=_init_evaluator, init_args=init_args,
                      chunk_size=plan.chunk_size, chunk_dir=plan.chunk_dir, key=key,
                      progress="detect" if progress else None, unit="image", **runner)
