@@ -136,6 +136,26 @@ def found_wac(ellipses: np.ndarray, labels: np.ndarray) -> np.ndarray:
     return out
 
 
+def turned_labels(labels: np.ndarray, shape: tuple[int, int], quarter_turns: int) -> np.ndarray:
+    """The WAC labels turned by ``quarter_turns`` x 90 deg about the image centre (x, y, d; d kept): the same sizes
+    over other ground, for the recall a detector's density alone would give."""
+    h, w = shape
+    cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
+    x, y = labels[:, 0] - cx, labels[:, 1] - cy
+    for _ in range(quarter_turns % 4):
+        x, y = -y, x
+    return np.column_stack([x + cx, y + cy, labels[:, 2]])
+
+
+def chance_recall(ellipses: np.ndarray, labels: np.ndarray, shape: tuple[int, int]) -> float:
+    """The mean recall of the labels turned by 90, 180 and 270 deg (:func:`turned_labels`; 180 deg alone for an
+    image that is not square, which a quarter turn would leave): what the matching rule grants the same detections
+    at places where the labelled craters are not (a square polar mosaic turns into itself; a turned label may land
+    on another crater, so this bounds chance from above)."""
+    turns = (1, 2, 3) if shape[0] == shape[1] else (2,)
+    return float(np.mean([found_wac(ellipses, turned_labels(labels, shape, k)).mean() for k in turns]))
+
+
 def box_agreement(detection_boxes: np.ndarray, scores: np.ndarray, label_boxes: np.ndarray,
                   min_iou: float = LOOSE_IOU) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """How the detections that overlap each label agree with it in size and centre.
@@ -371,6 +391,7 @@ def score_wac(model, folder: Path, threshold: float, bias, args, overlay_dir: Pa
             by_size.append({"d_px": [lo, hi], "labels": int(in_bin.sum()),
                             "recall": float(found[in_bin].mean()) if in_bin.any() else None})
         out[pole] = {"labels": int(labels.shape[0]), "found": int(found.sum()), "recall": float(found.mean()),
+                     "chance_recall": chance_recall(ellipses, labels, image.shape[:2]),
                      "detections": int(ellipses.shape[0]), "by_size": by_size, "seconds": seconds,
                      "scale": args.wac_scale, "pyramid_levels": args.wac_pyramid}
         if overlay_dir is not None:
@@ -501,9 +522,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\nLROC WAC polar mosaics (Head et al. 2010 craters >= 20 km; recall only), pyramid levels {levels}"
               + ("" if args.wac_level_thresholds is None else
                  ", thresholds by level " + " / ".join(f"{t:g}" for t in args.wac_level_thresholds)))
-        print("| pole | labels | found | recall | detections | s |\n|---|---|---|---|---|---|")
+        print("| pole | labels | found | recall | chance recall (labels turned 90/180/270 deg) | detections | s |\n"
+              "|---|---|---|---|---|---|---|")
         for pole, r in result["wac_polar"].items():
-            print(f"| {pole} | {r['labels']} | {r['found']} | {r['recall']:.3f} | {r['detections']} | {r['seconds']:.1f} |")
+            print(f"| {pole} | {r['labels']} | {r['found']} | {r['recall']:.3f} | {r['chance_recall']:.3f} | "
+                  f"{r['detections']} | {r['seconds']:.1f} |")
     atomic_write_json(args.json, result)
     print(f"\nwrote {args.json}")
     return 0

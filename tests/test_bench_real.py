@@ -89,3 +89,25 @@ def test_box_scale_scales_the_detections_before_scoring_and_is_recorded(monkeypa
     scaled = bench_real.score_boxes(None, items, 0.5, None, args, 1.0, 1, None, None)
     assert scaled["true_positives"] == 1 and scaled["box_scale"] == pytest.approx(1.0 / 0.7)
     assert ellipses[0, 2] == 7.0  # the detector's own ellipses are left as they were
+
+
+def test_the_wac_chance_recall_is_what_the_detections_find_where_the_craters_are_not():
+    from bench_real import chance_recall, found_wac, turned_labels
+
+    shape = (101, 101)  # centre (50, 50)
+    labels = np.array([[80.0, 50.0, 10.0], [50.0, 20.0, 6.0]])
+    np.testing.assert_allclose(turned_labels(labels, shape, 1), [[50.0, 80.0, 10.0], [80.0, 50.0, 6.0]])
+    np.testing.assert_allclose(turned_labels(labels, shape, 4), labels)
+    # Not square (61 rows, 101 columns: centre x 50, y 30): the half turn keeps the labels inside, and only it counts.
+    wide = np.array([[90.0, 10.0, 6.0]])
+    np.testing.assert_allclose(turned_labels(wide, (61, 101), 2), [[10.0, 50.0, 6.0]])
+    assert chance_recall(np.array([[10.0, 50.0, 3.0, 3.0, 0.0]]), wide, (61, 101)) == 1.0
+    # Detections on the two craters: every label found, and a turned label meets a detection only where it lands on
+    # the other crater's (the second label turned by 90 deg lands on the first crater, the first turned by 270 deg on
+    # the second; radii 5 and 3 lie within 2x of both): 1/2, 0 and 1/2 of the labels at 90, 180 and 270 deg.
+    on_craters = np.array([[80.0, 50.0, 5.0, 5.0, 0.0], [50.0, 20.0, 3.0, 3.0, 0.0]])
+    assert found_wac(on_craters, labels).all()
+    assert chance_recall(on_craters, labels, shape) == pytest.approx(1 / 3)
+    # A carpet of detections of every size finds the turned labels as often as the real ones.
+    grid = np.array([[x, y, r, r, 0.0] for x in range(0, 101, 2) for y in range(0, 101, 2) for r in (3.0, 5.0)])
+    assert found_wac(grid, labels).all() and chance_recall(grid, labels, shape) == 1.0

@@ -242,6 +242,7 @@ def validate_checkpoint(checkpoint: Any, path: str | Path = "checkpoint") -> Tra
     if metrics.get("val") is not None:
         _check_epoch_metrics(path, "metrics.val", metrics["val"])
     _check_ellipse_bias(path, checkpoint.get("ellipse_bias"))
+    _check_threshold_source(path, checkpoint.get("threshold_source"), checkpoint["threshold"])
     return config
 
 
@@ -285,6 +286,27 @@ def _check_history(path, history: Any) -> None:
         for key in ("train_s", "val_s_per_image"):
             if key in record:
                 _check_number(path, f"history[{k}].{key}", record[key], 0.0)
+
+
+def _check_threshold_source(path, source: Any, threshold: float) -> None:
+    """Where ``train threshold`` re-picked the threshold: ``dataset``, ``split``, ``images``, ``threshold``,
+    ``previous``, ``precision``, ``recall``, ``f1``, ``f1_previous`` (None when not in the sweep)."""
+    if source is None:
+        return
+    if not isinstance(source, Mapping):
+        raise _bad(path, "threshold_source", source, "expected a mapping (dataset, split, images, threshold ...)")
+    for key in ("dataset", "split"):
+        if not isinstance(source.get(key), str):
+            raise _bad(path, f"threshold_source.{key}", source.get(key), "expected a string")
+    _check_count(path, "threshold_source.images", source.get("images"))
+    for key in ("threshold", "previous", "precision", "recall", "f1"):
+        _check_number(path, f"threshold_source.{key}", source.get(key), 0.0, 1.0)
+    if source.get("f1_previous") is not None:
+        _check_number(path, "threshold_source.f1_previous", source["f1_previous"], 0.0, 1.0)
+    if float(source["threshold"]) != float(threshold):
+        raise _bad(path, "threshold_source.threshold", source["threshold"],
+                   f"is not the checkpoint's threshold {float(threshold):g} (a stale record: the threshold was "
+                   "changed by hand; remove threshold_source, or rerun train threshold on the file before)")
 
 
 def _check_ellipse_bias(path, bias: Any) -> None:
@@ -902,7 +924,7 @@ def card_text(checkpoint: dict[str, Any], name: str, sha256: str, size_bytes: in
              f"| training wall time | {train_s / 60:.1f} min of training steps, "
              f"{sum(h.get('val_s_per_image', 0) * (val.get('images') or 0) for h in history) / 60:.1f} min of "
              "validation |",
-             f"| confidence threshold | {checkpoint['threshold']:.2f} (best validation F1) |",
+             f"| confidence threshold | {_threshold_text(checkpoint)} |",
              f"| ellipse calibration | {_calibration_text(checkpoint)} |",
              f"| commit | `{checkpoint.get('commit')}` |", "",
              "## Validation per epoch", "", "| epoch | loss | precision | recall | F1 | threshold |",
@@ -920,6 +942,16 @@ def card_text(checkpoint: dict[str, Any], name: str, sha256: str, size_bytes: in
     if notes:
         lines += ["", notes]
     return "\n".join(lines) + "\n"
+
+
+def _threshold_text(checkpoint: dict[str, Any]) -> str:
+    source = checkpoint.get("threshold_source")
+    if not source:
+        return f"{checkpoint['threshold']:.2f} (best validation F1)"
+    at_previous = ("" if source.get("f1_previous") is None else f", F1 {source['f1_previous']:.3f} there")
+    return (f"{checkpoint['threshold']:.2f} (best F1 {source['f1']:.3f}, P {source['precision']:.3f}, "
+            f"R {source['recall']:.3f}, on `{source['dataset']}`, split {source['split']}, {source['images']} images, "
+            f"re-picked by `train threshold` from {source['previous']:.2f}{at_previous})")
 
 
 def _calibration_text(checkpoint: dict[str, Any]) -> str:

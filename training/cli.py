@@ -1,5 +1,6 @@
 """``train``: crater detector training (``train cda``), evaluation (``train evaluate``), calibration
-(``train calibrate``) and export."""
+(``train calibrate``), the threshold of another world's renders (``train threshold``), export and adaptation
+(``train adapt``)."""
 
 from __future__ import annotations
 
@@ -30,7 +31,14 @@ from training.adapt import adapt_checkpoint, image_files, load_adapt_config
 from training.checkpoint import export_with_card
 from training.config import load_train_config
 from training.data import dataset_inputs
-from training.evaluation import CALIBRATION_MATCH_IOU, calibrate_checkpoint, evaluate_checkpoint, format_table3
+from training.evaluation import (
+    CALIBRATION_MATCH_IOU,
+    THRESHOLD_TOLERANCE,
+    calibrate_checkpoint,
+    evaluate_checkpoint,
+    format_table3,
+    pick_threshold,
+)
 from training.train import train_cda
 
 app = typer.Typer(help="Train the crater detection algorithm (Mask R-CNN, MobileNetV2 backbone).",
@@ -166,6 +174,39 @@ def calibrate_command(
         for k, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
             if table["true_positives"][k]:
                 typer.echo(line(table, k, lo, hi) + f"a {table['a_px'][k]:+.3f}, b {table['b_px'][k]:+.3f} px")
+
+
+@app.command("threshold")
+def threshold_command(
+    checkpoint: Path = checkpoint_option(),
+    dataset: Path = dataset_option("renders of the world the detector is to run in, with annotations.json, that it "
+                                   "was not trained on"),
+    out: Path = out_option("file", "the checkpoint with the re-picked threshold (may be --checkpoint itself)"),
+    split: str = typer.Option("val", "--split", help="train, val, test or all."),
+    limit: Optional[int] = typer.Option(None, "--limit", help="At most this many images of the split."),
+    device: str = device_option(),
+    workers: int = workers_option(),
+    executor: str = executor_option(),
+    ray_address: Optional[str] = ray_address_option(),
+    progress: bool = progress_option(),
+) -> None:
+    """Re-pick the confidence threshold by best mask F1 on another dataset's split (train cda's rule), for a detector
+    moved to another world; the weights and the ellipse calibration stay."""
+    _check_run_flags(device, None, limit, workers, executor)
+    check_writable(out, "--out", "file")
+    check_output_outside_inputs(out, dataset_inputs(dataset), flag="--out")
+    source, bias = pick_threshold(checkpoint, dataset, out, split=split, limit=limit, device=device,
+                                  progress=progress, workers=workers, executor=executor, ray_address=ray_address)
+    before = "" if source["f1_previous"] is None else f"; F1 {source['f1_previous']:.3f} at {source['previous']:.2f}"
+    typer.echo(f"threshold {source['previous']:.2f} -> {source['threshold']:.2f}: best F1 {source['f1']:.3f} "
+               f"(P {source['precision']:.3f}, R {source['recall']:.3f}) on {source['images']} images of "
+               f"{source['dataset']}, split {source['split']}{before} -> {out}")
+    if bias:
+        measured = bias.get("threshold")
+        if measured is None or abs(float(measured) - source["threshold"]) >= THRESHOLD_TOLERANCE:
+            at = "an unknown threshold" if measured is None else f"threshold {float(measured):.2f}"
+            typer.echo(f"note: the ellipse calibration was measured at {at}; rerun train calibrate on its images "
+                       f"({bias.get('dataset')}, split {bias.get('split')}) to measure it at the new one")
 
 
 @app.command("export")

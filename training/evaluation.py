@@ -74,6 +74,9 @@ MATCH_IOU = 0.5
 #: -2.387 px from 3,382 true positives at IoU > 0.5, -2.895 px from 4,754 at IoU > 0.3.
 CALIBRATION_MATCH_IOU = 0.3
 
+#: Two confidence thresholds closer than this are the same (sweep grids are written to two decimals).
+THRESHOLD_TOLERANCE = 1e-9
+
 
 def _angle_error(theta_a: float, theta_b: float) -> float:
     """The angle between two ellipse orientations (rad, in [0, pi/2]; orientations are modulo pi)."""
@@ -564,6 +567,89 @@ def calibrate_checkpoint(checkpoint: str | Path, dataset_dirs: str | Path | Sequ
     validate_checkpoint(calibrated, f"{out} (not written)")  # a median beyond MAX_ELLIPSE_BIAS_PX is no calibration
     save_checkpoint(out, calibrated)
     return bias
+
+
+def pick_threshold(checkpoint: str | Path, dataset_dir: str | Path, out: str | Path, split: str = "val",
+                   limit: int | None = None, device: str = "cpu", progress: bool = True, workers: int = 1,
+                   executor: str = "process", ray_address: str | None = None) -> dict:
+    """Re-pick a detector's confidence threshold on renders of the world it is to run in; write the checkpoint.
+
+    ``train cda`` picks the threshold of best validation F1 on the renders it trained with. A
+    detector moved to another world (a calibration to crest rims, other relief, other lighting)
+    keeps that operating point unless it is picked again: this is the same rule (the lowest
+    threshold of best mask F1, ``SweepAccumulator.best``, labels filtered as the checkpoint was
+    trained; the checkpoint's own ``eval.score_thresholds``, at mask IoU > 0.5) on another dataset's split. The
+    checkpoint is copied with ``threshold`` replaced and
+    ``threshold_source`` recording where it came from; its weights and any ``ellipse_bias`` stay
+    as they are (a calibration measured at another threshold is reported by the caller: its true
+    positives were those of the old threshold). Use renders the detector was not trained on, and
+    never the images it is to be scored on.
+
+    Parameters
+    ----------
+    checkpoint : str or Path
+        A ``train cda`` checkpoint.
+    dataset_dir : str or Path
+        A dataset folder with images, ``annotations.json`` and ``split.json``.
+    out : str or Path
+        Where the re-thresholded checkpoint is written (may be ``checkpoint`` itself: atomic).
+    split : str
+        ``train``, ``val``, ``test`` or ``all``.
+    limit : int, optional
+        At most this many images of the split (evenly over it).
+    device : str
+        Torch device the network runs on, as :func:`evaluate_checkpoint`.
+    progress : bool
+        Show a progress bar.
+    workers : int
+        Worker processes, as :func:`evaluate_checkpoint`.
+    executor : str
+        ``process`` or ``ray``, as :func:`evaluate_checkpoint`.
+    ray_address : str, optional
+        A Ray cluster's address (``executor="ray"``).
+
+    Returns
+    -------
+    source : dict
+        The ``threshold_source`` stored: ``dataset``, ``split``, ``images``, ``threshold`` (the new one),
+        ``previous`` (the checkpoint's before), ``precision``, ``recall``, ``f1`` at the new threshold,
+        ``f1_previous`` (F1 of the same split at the previous threshold, or None when the sweep lacks it).
+    ellipse_bias : dict or None
+        The checkpoint's calibration, kept as it was (its ``threshold`` says where it was measured).
+
+    Raises
+    ------
+    stella.errors.InputError
+        For a bad checkpoint or dataset, a checkpoint selected at another mask IoU than the tables' 0.5, or a
+        split on which no threshold gives a true positive.
+    """
+    ckpt = load_checkpoint(checkpoint)
+    selection = checkpoint_config(ckpt, checkpoint).eval
+    if float(selection.iou_threshold) != MATCH_IOU:
+        raise InputError(f"{checkpoint}: field 'config.eval.iou_threshold', value {selection.iou_threshold!r}: train "
+                         f"threshold matches masks at IoU > {MATCH_IOU:g}, the tables' gate, not the one this "
+                         "checkpoint was selected at")
+    check_calibration_datasets([Path(dataset_dir)], split)
+    report = evaluate_checkpoint(checkpoint, dataset_dir, split=split, limit=limit, device=device,
+                                 progress=progress, workers=workers, executor=executor, ray_address=ray_address,
+                                 thresholds=selection.score_thresholds)
+    sweep = report["sweep"]
+    if max(sweep["f1"]) <= 0.0:
+        raise InputError(f"{Path(dataset_dir)}: split '{split}' gives no true positive at any threshold of the sweep "
+                         f"({report['images']} images; labels filtered as the checkpoint was trained): no F1 to "
+                         "pick a threshold by")
+    best = sweep["threshold"].index(report["threshold"])  # SweepAccumulator.best: the lowest threshold of best F1
+    previous = float(ckpt["threshold"])
+    at_previous = [k for k, t in enumerate(sweep["threshold"]) if abs(t - previous) < THRESHOLD_TOLERANCE]
+    source = {"dataset": str(Path(dataset_dir)), "split": split, "images": int(report["images"]),
+              "threshold": float(sweep["threshold"][best]), "previous": previous,
+              "precision": float(sweep["precision"][best]), "recall": float(sweep["recall"][best]),
+              "f1": float(sweep["f1"][best]),
+              "f1_previous": float(sweep["f1"][at_previous[0]]) if at_previous else None}
+    picked = {**ckpt, "threshold": source["threshold"], "threshold_source": source}
+    validate_checkpoint(picked, f"{out} (not written)")
+    save_checkpoint(out, picked)
+    return source, ckpt.get("ellipse_bias")
 
 
 def check_calibration_datasets(folders: Sequence[Path], split: str) -> None:

@@ -2,7 +2,7 @@
 
 Each row corrupts a copy of the smoke-trained ``best.pt`` (the session's ``smoke_run``) and names
 the fragment its one error line must show. Every command that reads a checkpoint (``train
-evaluate``, ``train calibrate``, ``train export``) must exit 2 with that one line, naming the
+evaluate``, ``train calibrate``, ``train threshold``, ``train export``) must exit 2 with that one line, naming the
 checkpoint file, and write nothing: before the fix an empty file raised IndexError inside the
 error handler, a NaN calibration gave "0 craters" with exit 0 and NaN in the JSON, an x bias of
 1e9 moved every detection by -1e9 px, and NaN weights gave 0 craters with exit 0.
@@ -94,6 +94,15 @@ def bias(**changes):
     return write
 
 
+def threshold_source(**changes):
+    """A ``train threshold`` record of the checkpoint's own threshold, one field changed."""
+    def write(checkpoint, path):
+        good = {"dataset": "d", "split": "val", "images": 3, "threshold": checkpoint["threshold"], "previous": 0.5,
+                "precision": 0.4, "recall": 0.3, "f1": 0.34, "f1_previous": 0.3}
+        save_checkpoint(path, {**checkpoint, "threshold_source": {**good, **changes}})
+    return write
+
+
 def sun_table(**changes):
     return bias(by_solar_angle={**GOOD_BIAS["by_solar_angle"], **changes})
 
@@ -141,6 +150,14 @@ BAD = [
     ("config-lr-nan", config(lambda c: c["optim"].__setitem__("lr", NAN)), "field 'config.optim.lr', value nan"),
     ("config-other-network", config(lambda c: c["model"].__setitem__("fpn_channels", 32)),
      "the weights do not fit the network of its config"),
+    # where train threshold re-picked the threshold
+    ("threshold-source-a-list", fields(threshold_source=[0.6]),
+     "field 'threshold_source', value a list of 1: expected a mapping"),
+    ("threshold-source-stale", threshold_source(threshold=0.123),
+     "field 'threshold_source.threshold', value 0.123: is not the checkpoint's threshold"),
+    ("threshold-source-f1-nan", threshold_source(f1=NAN), "field 'threshold_source.f1', value nan: must be finite"),
+    ("threshold-source-no-split", threshold_source(split=None),
+     "field 'threshold_source.split', value None: expected a string"),
     # the ellipse calibration
     ("bias-a-list", fields(ellipse_bias=[0.1, 0.2, 0.0, 0.0]), "field 'ellipse_bias', value a list of 4: expected a mapping"),
     ("bias-nan", bias(x_px=NAN), "field 'ellipse_bias.x_px', value nan: must be finite"),
@@ -185,6 +202,8 @@ def commands(bad: Path, smoke_dataset: Path, out: Path) -> dict[str, list]:
         "calibrate": ["calibrate", "--checkpoint", bad, "--dataset", smoke_dataset, "--split", "all",
                       "--out", out / "c.pt", "--no-progress"],
         "export": ["export", "--checkpoint", bad, "--out", out / "e.pt"],
+        "threshold": ["threshold", "--checkpoint", bad, "--dataset", smoke_dataset, "--split", "all",
+                      "--out", out / "t.pt", "--no-progress"],
     }
 
 
@@ -200,11 +219,12 @@ def one_error_line(err: str) -> str:
     return lines[0]
 
 
-#: ``train calibrate`` loads through the same code as ``train evaluate``: a few rows of each kind suffice.
+#: ``train calibrate`` and ``train threshold`` load through the same code as ``train evaluate``: a few rows of each
+#: kind suffice.
 CALIBRATE_ROWS = ("empty-file", "threshold-nan", "weights-nan", "weight-wrong-shape", "config-lr-nan", "bias-nan",
                   "sun-table-short")
-CASES = [(*row, command) for row in BAD for command in ("evaluate", "export", "calibrate")
-         if command != "calibrate" or row[0] in CALIBRATE_ROWS]
+CASES = [(*row, command) for row in BAD for command in ("evaluate", "export", "calibrate", "threshold")
+         if command not in ("calibrate", "threshold") or row[0] in CALIBRATE_ROWS + ("threshold-source-stale",)]
 
 
 @pytest.mark.parametrize("name, corrupt, fragment, command", CASES, ids=[f"{c[0]}-{c[3]}" for c in CASES])

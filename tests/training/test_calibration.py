@@ -248,3 +248,66 @@ def test_calibrate_keeps_its_gate_and_refuses_a_gate_that_is_no_iou(smoke_run, s
             calibrate_checkpoint(smoke_run / "best.pt", smoke_dataset, tmp_path / "d.pt", split="all",
                                  progress=False, match_iou=bad)
     assert not (tmp_path / "d.pt").exists()
+
+
+def test_train_threshold_re_picks_the_best_f1_threshold_and_keeps_the_weights_and_calibration(
+        smoke_run, smoke_dataset, tmp_path, run_cli):
+    """``train threshold`` moves the operating point to the best F1 of another split, by train cda's rule (the
+    lowest threshold of the highest F1), and records where it came from; the weights and the calibration stay."""
+    from training.checkpoint import model_card, save_checkpoint
+    from training.cli import app
+
+    ckpt = load_checkpoint(smoke_run / "best.pt")
+    calibrated_at = {"x_px": 0.25, "y_px": -0.5, "a_px": 0.0, "b_px": 0.0, "threshold": 0.95}
+    far = tmp_path / "far.pt"  # an operating point far from any best F1
+    save_checkpoint(far, {**ckpt, "threshold": 0.95, "ellipse_bias": calibrated_at})
+    sweep = evaluate_checkpoint(far, smoke_dataset, split="all", progress=False)["sweep"]
+    f1 = np.array(sweep["f1"])
+    expected = float(sweep["threshold"][int(np.flatnonzero(f1 == f1.max())[0])])
+    assert f1.max() > f1[sweep["threshold"].index(0.95)]  # the sweep has a better point than the given one
+
+    out = tmp_path / "picked.pt"
+    code, stdout, err = run_cli(app, ["threshold", "--checkpoint", far, "--dataset", smoke_dataset, "--split", "all",
+                                      "--out", out, "--no-progress"])
+    assert code == 0, err
+    assert f"threshold 0.95 -> {expected:.2f}: best F1 {f1.max():.3f}" in stdout
+    assert "the ellipse calibration was measured at threshold 0.95; rerun train calibrate" in stdout
+    picked = load_checkpoint(out)
+    assert picked["threshold"] == expected
+    source = picked["threshold_source"]
+    assert (source["previous"], source["split"], source["images"]) == (0.95, "all", len(Dataset(smoke_dataset)
+                                                                                       .split_ids("all")))
+    assert source["f1"] == pytest.approx(f1.max()) and source["f1_previous"] == pytest.approx(f1[sweep["threshold"].index(0.95)])
+    assert picked["ellipse_bias"] == calibrated_at
+    assert all(torch_equal(picked["model"][k], ckpt["model"][k]) for k in ckpt["model"])
+    # At the new threshold the split's F1 is the one recorded.
+    again = evaluate_checkpoint(out, smoke_dataset, split="all", progress=False, threshold=picked["threshold"])
+    assert again["table3"]["f1"] == pytest.approx(source["f1"])
+    assert f"{expected:.2f} (best F1 {source['f1']:.3f}" in model_card(out)
+    assert "re-picked by `train threshold` from 0.95" in model_card(out)
+    # The exported file keeps the record and loads (the weights in half precision, the threshold exact).
+    from training.checkpoint import export_checkpoint
+
+    exported = load_checkpoint(export_checkpoint(out, tmp_path / "slim.pt"))
+    assert exported["threshold"] == expected and exported["threshold_source"] == source
+
+
+def test_train_threshold_refuses_a_split_without_any_true_positive(smoke_run, smoke_dataset, tmp_path, run_cli):
+    """No F1 to pick by (here every label is filtered out by an absurd contrast floor): one line, nothing written."""
+    from training.checkpoint import save_checkpoint
+    from training.cli import app
+
+    ckpt = load_checkpoint(smoke_run / "best.pt")
+    blind = tmp_path / "blind.pt"
+    config = {**ckpt["config"], "data": {**ckpt["config"]["data"], "min_label_contrast": 100.0}}
+    save_checkpoint(blind, {**ckpt, "config": config})
+    code, stdout, err = run_cli(app, ["threshold", "--checkpoint", blind, "--dataset", smoke_dataset, "--split",
+                                      "all", "--out", tmp_path / "t.pt", "--no-progress"])
+    assert code == 2 and "gives no true positive at any threshold of the sweep" in err, (stdout, err)
+    assert not (tmp_path / "t.pt").exists()
+
+
+def torch_equal(a, b) -> bool:
+    import torch
+
+    return bool(torch.equal(a, b))

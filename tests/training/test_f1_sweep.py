@@ -63,3 +63,12 @@ def test_a_threshold_with_no_detection_has_zero_precision_and_f1():
     table = sweep.table()
     assert table["precision"] == [1.0, 0.0] and table["recall"] == [0.5, 0.0]
     assert table["f1"] == pytest.approx([2 / 3, 0.0])
+
+
+def test_tied_f1_picks_the_lowest_threshold():
+    """``train cda`` and ``train threshold`` both pick by ``best``: on a tie, the lowest threshold of best F1."""
+    sweep = SweepAccumulator(np.array([0.3, 0.5, 0.7]))
+    # Two true positives scored 0.8 and no false one: every threshold gives P = 1, R = 1/2, F1 = 2/3.
+    sweep.add(np.array([0.8, 0.8]), np.array([True, True]), 4)
+    assert sweep.table()["f1"] == pytest.approx([2 / 3] * 3)
+    assert sweep.best()["threshold"] == 0.3
