@@ -325,10 +325,11 @@ def _accumulate_sweep(records: list[dict], sun: dict, thresholds) -> tuple[Sweep
     return accumulator, infer_s
 
 
-def _at_threshold(record: dict, t: float) -> tuple[np.ndarray, np.ndarray]:
-    """A record's detections kept at confidence ``t`` and, of those, the true positives (boolean masks)."""
+def _at_threshold(record: dict, t: float, matches: str = "matched") -> tuple[np.ndarray, np.ndarray]:
+    """A record's detections kept at confidence ``t`` and, of those, the true positives of its matching
+    ``matches`` (``matched`` or ``sampled``; boolean masks)."""
     keep = record["scores"] >= t
-    return keep, keep & (record["matched"] >= 0)
+    return keep, keep & (record[matches] >= 0)
 
 
 def _table3(records: list[dict], t: float) -> dict:
@@ -398,8 +399,7 @@ def _true_positive_errors(records: list[dict], t: float, ckpt: dict, sun: dict,
     errors, raw_rows = [], []
     for rec in records:
         matched = rec[matches]  # a record without its "sampled" matching is an error, not the 0.5 one
-        scores = np.asarray(rec["scores"])
-        tp_mask = (scores >= t) & (matched >= 0)
+        _, tp_mask = _at_threshold(rec, t, matches)
         image_sun = sun.get(rec["image_id"])
         offsets = image_offsets(ckpt, image_sun)
         in_catalogue = rec.get("in_catalogue")
@@ -571,7 +571,7 @@ def calibrate_checkpoint(checkpoint: str | Path, dataset_dirs: str | Path | Sequ
 
 def pick_threshold(checkpoint: str | Path, dataset_dir: str | Path, out: str | Path, split: str = "val",
                    limit: int | None = None, device: str = "cpu", progress: bool = True, workers: int = 1,
-                   executor: str = "process", ray_address: str | None = None) -> dict:
+                   executor: str = "process", ray_address: str | None = None) -> tuple[dict, dict | None]:
     """Re-pick a detector's confidence threshold on renders of the world it is to run in; write the checkpoint.
 
     ``train cda`` picks the threshold of best validation F1 on the renders it trained with. A
@@ -642,7 +642,7 @@ def pick_threshold(checkpoint: str | Path, dataset_dir: str | Path, out: str | P
     previous = float(ckpt["threshold"])
     at_previous = [k for k, t in enumerate(sweep["threshold"]) if abs(t - previous) < THRESHOLD_TOLERANCE]
     source = {"dataset": str(Path(dataset_dir)), "split": split, "images": int(report["images"]),
-              "threshold": float(sweep["threshold"][best]), "previous": previous,
+              "threshold": float(report["threshold"]), "previous": previous,
               "precision": float(sweep["precision"][best]), "recall": float(sweep["recall"][best]),
               "f1": float(sweep["f1"][best]),
               "f1_previous": float(sweep["f1"][at_previous[0]]) if at_previous else None}

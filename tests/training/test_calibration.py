@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+import torch
 
 from stella.errors import InputError
 from stella.io.dataset import Dataset
@@ -279,7 +280,7 @@ def test_train_threshold_re_picks_the_best_f1_threshold_and_keeps_the_weights_an
                                                                                        .split_ids("all")))
     assert source["f1"] == pytest.approx(f1.max()) and source["f1_previous"] == pytest.approx(f1[sweep["threshold"].index(0.95)])
     assert picked["ellipse_bias"] == calibrated_at
-    assert all(torch_equal(picked["model"][k], ckpt["model"][k]) for k in ckpt["model"])
+    assert all(torch.equal(picked["model"][k], ckpt["model"][k]) for k in ckpt["model"])
     # At the new threshold the split's F1 is the one recorded.
     again = evaluate_checkpoint(out, smoke_dataset, split="all", progress=False, threshold=picked["threshold"])
     assert again["table3"]["f1"] == pytest.approx(source["f1"])
@@ -306,8 +307,3 @@ def test_train_threshold_refuses_a_split_without_any_true_positive(smoke_run, sm
     assert code == 2 and "gives no true positive at any threshold of the sweep" in err, (stdout, err)
     assert not (tmp_path / "t.pt").exists()
 
-
-def torch_equal(a, b) -> bool:
-    import torch
-
-    return bool(torch.equal(a, b))
