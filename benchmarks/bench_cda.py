@@ -8,13 +8,16 @@ Two test sets the detector never trained on, rendered here (cached in ``--out-di
   zenith at the boresight), over the embedded world.
 
 For each: precision, recall, F1, detections and true positives per image at the checkpoint's
-threshold (one-to-one matching at mask IoU > 0.5), F1 by solar-angle bin, CPU inference time
+threshold (one-to-one matching at mask IoU > 0.5), F1 by solar-angle bin, recall by label contrast and
+size (which labels it misses: the faint or the plain ones) and F1 on the plainly shown labels alone,
+CPU inference time
 per image on one core, and what its detections give ``stella locate`` (images posed, median
 position error), through ``stella evaluate``. Prints a table and writes JSON.
 
     python benchmarks/bench_cda.py --checkpoint checkpoints/cda_cpu.pt --images 40
 
-``--world moon`` renders both sets in the moon world; ``--set KEY=VALUE`` (repeatable) overrides their
+``--contrast-gallery PNG`` draws the CRESENT+-like set's labels by contrast bin (which ones the
+renders plainly show). ``--world moon`` renders both sets in the moon world; ``--set KEY=VALUE`` (repeatable) overrides their
 dataset config further, e.g. ``--set catalogue.synthetic.crest_rims=true`` (docs/world.md, "Rim crests"),
 in a cache folder of its own.
 """
@@ -26,6 +29,8 @@ import hashlib
 import json
 import time
 from pathlib import Path
+
+import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -73,7 +78,9 @@ def run(checkpoint: Path, out_dir: Path, images: int, workers: int, world: str =
         results["sets"][name] = {
             "dataset": str(folder), "paper_table3": PAPER_TABLE3[paper], "table3": cda["table3"],
             "threshold": cda["threshold"], "by_solar_angle": cda["by_solar_angle"],
-            "recall_by_size": cda["recall_by_size"], "ellipse_quality": cda.get("ellipse_quality"),
+            "recall_by_size": cda["recall_by_size"], "recall_by_contrast": cda.get("recall_by_contrast"),
+            "f1_by_visibility": cda.get("f1_by_visibility"),
+            "ellipse_quality": cda.get("ellipse_quality"),
             "inference_s_per_image_1_thread": cda["seconds_per_image"],
             "posed_fraction": core["fraction_with_pose"], "images": core["images"],
             "position_error_median_m": core["position_error_m"]["median"],
@@ -84,7 +91,77 @@ def run(checkpoint: Path, out_dir: Path, images: int, workers: int, world: str =
     return results
 
 
+#: The gallery's crater sizes (label semi-major axis, px): large enough to see a rim at a glance,
+#: small enough for the whole crater and its surroundings in a 100 px crop.
+GALLERY_A_PX = (12.0, 20.0)
+GALLERY_CROP_PX = 100
+
+
+def gallery_labels(labels: dict, edges, per_bin: int, a_range=GALLERY_A_PX, size_px=(1024, 1024),
+                   crop_px: int = GALLERY_CROP_PX, seed: int = 0) -> list[np.ndarray]:
+    """Row indices of ``labels`` (``gt_ellipses.parquet`` columns) to show, per contrast bin of ``edges``:
+    up to ``per_bin`` labels of semi-major axis in ``a_range`` whose crop lies inside the image, drawn
+    without replacement by ``seed`` (sorted, so a bin's pick does not depend on the order of the rows)."""
+    rng = np.random.default_rng(seed)
+    a, c = np.asarray(labels["a_px"], dtype=float), np.asarray(labels["contrast"], dtype=float)
+    x, y = np.asarray(labels["x_px"], dtype=float), np.asarray(labels["y_px"], dtype=float)
+    half = crop_px / 2
+    inside = (x >= half) & (x < size_px[1] - half) & (y >= half) & (y < size_px[0] - half)
+    picks = []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        rows = np.flatnonzero(inside & (a >= a_range[0]) & (a < a_range[1]) & (c >= lo) & (c < hi))
+        picks.append(np.sort(rng.choice(rows, min(per_bin, rows.size), replace=False)) if rows.size else rows)
+    return picks
+
+
+def write_contrast_gallery(dataset_dir: Path, out: Path, per_bin: int = 6, seed: int = 0) -> Path:
+    """A picture of the test set's labels by contrast bin (rows), each crater twice: as rendered and with
+    its label drawn. Shows which labels an image plainly shows (``training.evaluation.CONTRAST_BINS``)."""
+    import cv2
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import pyarrow.parquet as pq
+
+    from training.evaluation import CONTRAST_BINS
+
+    labels = pq.read_table(dataset_dir / "gt_ellipses.parquet").to_pydict()
+    picks = gallery_labels(labels, CONTRAST_BINS, per_bin, seed=seed)
+    fig, axes = plt.subplots(len(picks), 2 * per_bin, figsize=(2 * per_bin * 1.1, len(picks) * 1.25), squeeze=False)
+    half = GALLERY_CROP_PX // 2
+    for i, rows in enumerate(picks):
+        lo, hi = CONTRAST_BINS[i], CONTRAST_BINS[i + 1]
+        axes[i, 0].set_ylabel(f">= {lo:g}" if np.isinf(hi) else f"{lo:g}-{hi:g}", fontsize=9)
+        for k in range(per_bin):
+            for j in (0, 1):
+                axes[i, 2 * k + j].set_xticks([])
+                axes[i, 2 * k + j].set_yticks([])
+            if k >= len(rows):
+                continue
+            r = int(rows[k])
+            image = cv2.imread(str(dataset_dir / "images" / f"{int(labels['image_id'][r]):06d}.png"),
+                               cv2.IMREAD_GRAYSCALE)
+            x, y = int(round(labels["x_px"][r])), int(round(labels["y_px"][r]))
+            crop = image[y - half:y + half, x - half:x + half]
+            drawn = cv2.cvtColor(crop, cv2.COLOR_GRAY2RGB)
+            centre = (float(labels["x_px"][r] - (x - half)), float(labels["y_px"][r] - (y - half)))
+            axes_px = (2 * float(labels["a_px"][r]), 2 * float(labels["b_px"][r]))
+            cv2.ellipse(drawn, (centre, axes_px, float(np.degrees(labels["theta_rad"][r]))), (0, 255, 0), 1)
+            axes[i, 2 * k].imshow(crop, cmap="gray", vmin=0, vmax=255)
+            axes[i, 2 * k + 1].imshow(drawn)
+    fig.suptitle(f"labels of {GALLERY_A_PX[0]:g}-{GALLERY_A_PX[1]:g} px semi-major axis by contrast (rows): "
+                 f"as rendered, and with the label", fontsize=10)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=90)
+    plt.close(fig)
+    return out
+
+
 def print_table(results: dict) -> None:
+    from training.evaluation import format_f1_by_visibility, format_recall_by_contrast
+
     print(f"{'set':<20} {'P':>6} {'R':>6} {'F1':>6} {'det/img':>8} {'TP/img':>7} {'thr':>5} {'s/img':>6} "
           f"{'posed %':>8} {'pos med m':>10}")
     for name, r in results["sets"].items():
@@ -97,6 +174,10 @@ def print_table(results: dict) -> None:
         bins = ", ".join(f"{b['solar_angle_deg'][0]:.0f}-{b['solar_angle_deg'][1]:.0f} deg: F1 {b['f1']:.2f} "
                          f"({b['images']} img)" for b in r["by_solar_angle"])
         print(f"  F1 by solar angle: {bins}")
+        if r.get("recall_by_contrast"):
+            print("  " + format_recall_by_contrast(r["recall_by_contrast"]))
+        if r.get("f1_by_visibility"):
+            print("  " + format_f1_by_visibility(r["f1_by_visibility"]))
 
 
 def main() -> None:
@@ -114,9 +195,14 @@ def main() -> None:
                         help="a stella evaluate config override for both runs (repeatable), e.g. "
                              "locate.identify.completeness_margin=1.06 (default: stella evaluate's defaults)")
     parser.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "cda.json")
+    parser.add_argument("--contrast-gallery", type=Path, default=None, metavar="PNG",
+                        help="also draw the CRESENT+-like set's labels by contrast bin into this picture")
     args = parser.parse_args()
     results = run(args.checkpoint, args.out_dir, args.images, args.workers, args.world, tuple(args.sets),
                   tuple(args.evaluate_sets))
+    if args.contrast_gallery is not None:
+        folder = build("cresent_plus_test", args.out_dir, args.images, args.workers, args.world, tuple(args.sets))
+        print(f"wrote {write_contrast_gallery(folder, args.contrast_gallery)}")
     print_table(results)
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(results, indent=2) + "\n")

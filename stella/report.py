@@ -217,6 +217,53 @@ def html_table(header: list[str], rows: list[list[str]]) -> str:
     return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
 
 
+def contrast_rows(table: dict) -> tuple[list[str], list[list[str]]]:
+    """The header and rows of a ``recall_by_contrast`` table (``cda_metrics.json``): one row per size bin
+    with labels, one column per contrast bin, each cell ``recall (labels)``, and a row of all sizes.
+
+    Parameters
+    ----------
+    table : dict
+        :func:`training.evaluation._recall_by_contrast`'s table.
+
+    Returns
+    -------
+    header, rows : list of str, list of list of str
+        The table's header and rows.
+    """
+    def span(edges, k, unit=""):
+        lo, hi = edges[k], edges[k + 1]
+        return f">= {lo:g}{unit}" if math.isinf(hi) else f"{lo:g}-{hi:g}{unit}"
+
+    def cell(recall, n):
+        return "" if not n else f"{recall:.2f} ({n})"
+
+    c_edges, a_edges = table["contrast_edges"], table["a_px_edges"]
+    header = ["semi-major axis / contrast", *(span(c_edges, k) for k in range(len(c_edges) - 1))]
+    rows = [[span(a_edges, i, " px"), *(cell(r, n) for r, n in zip(recall, labels))]
+            for i, (recall, labels) in enumerate(zip(table["recall"], table["ground_truth"])) if any(labels)]
+    rows.append(["all", *(cell(r, n) for r, n in zip(table["recall_by_contrast"], table["ground_truth_by_contrast"]))])
+    return header, rows
+
+
+def visibility_rows(rows: list[dict]) -> tuple[list[str], list[list[str]]]:
+    """The header and rows of an ``f1_by_visibility`` table (``cda_metrics.json``), one row per contrast floor.
+
+    Parameters
+    ----------
+    rows : list of dict
+        :func:`training.evaluation._f1_by_visibility`'s rows.
+
+    Returns
+    -------
+    header, rows : list of str, list of list of str
+        The table's header and rows.
+    """
+    header = ["labels of contrast >=", "labels", "precision", "recall", "F1", "ignored detections"]
+    return header, [[f"{r['min_contrast']:g}", str(r["labels"]), f"{r['precision']:.3f}", f"{r['recall']:.3f}",
+                     f"{r['f1']:.3f}", str(r["ignored_detections"])] for r in rows]
+
+
 def cda_rows(cda: dict) -> list[list[str]]:
     """Rows of the crater detection table: this checkpoint, then the paper's Table 3 detectors.
 
@@ -886,6 +933,21 @@ def write_report(run_dir: Path, dataset: Dataset, detector: str, config, catalog
                 note += " Thresholds by level, finest first: " + " / ".join(f"{t:.2f}" for t in per_level) + "."
         sections.append(("Crater detection (the paper's Table 3)", markdown_table(CDA_HEADER, rows) + "\n\n" + note,
                          html_table(CDA_HEADER, rows) + f"<p>{inline_markdown_to_html(note)}</p>"))
+        if cda.get("recall_by_contrast"):
+            header, rows = contrast_rows(cda["recall_by_contrast"])
+            note = ("Recall of the labels by how plainly the image shows them (the contrast of `gt_ellipses.parquet`: "
+                    "the spread of grey levels inside the crater over the spread around it; about 1 where the image "
+                    "shows nothing) and by semi-major axis; labels in brackets.")
+            md_body, html_body = markdown_table(header, rows) + "\n\n" + note, html_table(header, rows)
+            html_body += f"<p>{inline_markdown_to_html(note)}</p>"
+            if cda.get("f1_by_visibility"):
+                header, rows = visibility_rows(cda["f1_by_visibility"])
+                note = ("The same detections against the labels of contrast C or more at any size, every label of "
+                        "the images included; a detection on a fainter label only is ignored, neither true nor "
+                        "false.")
+                md_body += "\n\n" + markdown_table(header, rows) + "\n\n" + note
+                html_body += html_table(header, rows) + f"<p>{inline_markdown_to_html(note)}</p>"
+            sections.append(("Which craters it finds", md_body, html_body))
     rows = pose_table_rows(metrics)
     sections.append(("Pose errors", markdown_table(POSE_HEADER, rows), html_table(POSE_HEADER, rows)))
     comparison = _comparison_section(run_dir, metrics) if getattr(config, "prior", "fixed") == "sequential" else None

@@ -111,3 +111,15 @@ def test_the_wac_chance_recall_is_what_the_detections_find_where_the_craters_are
     # A carpet of detections of every size finds the turned labels as often as the real ones.
     grid = np.array([[x, y, r, r, 0.0] for x in range(0, 101, 2) for y in range(0, 101, 2) for r in (3.0, 5.0)])
     assert found_wac(grid, labels).all() and chance_recall(grid, labels, shape) == 1.0
+
+
+def test_the_contrast_gallery_picks_labels_of_its_size_inside_the_image_per_contrast_bin():
+    from bench_cda import gallery_labels
+
+    labels = {"a_px": [15.0, 15.0, 15.0, 30.0, 15.0, 15.0], "contrast": [1.1, 1.2, 2.5, 2.5, 2.6, 2.7],
+              "x_px": [500.0, 500.0, 500.0, 500.0, 20.0, 600.0], "y_px": [500.0] * 6}
+    picks = gallery_labels(labels, (0.0, 1.3, 2.0, np.inf), per_bin=2, size_px=(1024, 1024), seed=3)
+    assert [p.tolist() for p in picks[:2]] == [[0, 1], []]  # the first bin's two; none in 1.3-2
+    # 2-inf: row 3 is too large and row 4 too near the edge for its crop, so rows 2 and 5 remain.
+    assert picks[2].tolist() == [2, 5]
+    assert [p.tolist() for p in gallery_labels(labels, (0.0, 1.3, 2.0, np.inf), per_bin=1, seed=3)][2] in ([2], [5])

@@ -32,3 +32,26 @@ def test_the_ablation_plot_is_replaced_by_its_reason_when_every_row_is_equal(tmp
     assert not (tmp_path / "a.png").exists()
     drawn = plot_ablation(_metrics([0.99, 0.98, 0.95, 0.90], [40.0, 38.0, 35.0, 33.0]), tmp_path / "b.png")
     assert isinstance(drawn, Path) and drawn.is_file() and drawn.stat().st_size > 1000
+
+
+def test_the_contrast_table_has_a_row_per_size_with_labels_and_a_row_of_all():
+    from stella.report import contrast_rows
+
+    table = {"contrast_edges": [0.0, 1.3, 2.0, float("inf")], "a_px_edges": [0.0, 5.0, 10.0, float("inf")],
+             "ground_truth": [[4, 2, 0], [0, 0, 0], [0, 1, 3]],
+             "recall": [[0.25, 0.5, None], [None, None, None], [None, 1.0, 2 / 3]],
+             "ground_truth_by_contrast": [4, 3, 3], "recall_by_contrast": [0.25, 2 / 3, 2 / 3]}
+    header, rows = contrast_rows(table)
+    assert header == ["semi-major axis / contrast", "0-1.3", "1.3-2", ">= 2"]
+    assert rows == [["0-5 px", "0.25 (4)", "0.50 (2)", ""],  # the 5-10 px row has no labels: left out
+                    [">= 10 px", "", "1.00 (1)", "0.67 (3)"],
+                    ["all", "0.25 (4)", "0.67 (3)", "0.67 (3)"]]
+
+
+def test_the_visibility_table_has_a_row_per_contrast_floor():
+    from stella.report import visibility_rows
+
+    header, rows = visibility_rows([{"min_contrast": 2.0, "labels": 120, "precision": 0.5, "recall": 0.25, "f1": 1 / 3,
+                                     "ignored_detections": 7, "true_positives": 30, "false_positives": 30}])
+    assert header[0] == "labels of contrast >=" and len(header) == len(rows[0])
+    assert rows == [["2", "120", "0.500", "0.250", "0.333", "7"]]

@@ -143,12 +143,30 @@ def match_image(prediction: Prediction, gt_rles: list[dict], iou_threshold: floa
     matched : numpy.ndarray of shape (D,), int64
         The matched ground-truth index of each prediction, -1 when unmatched (:func:`greedy_match`).
     """
-    if len(prediction) == 0 or not gt_rles:
-        return np.zeros((len(prediction), len(gt_rles))), np.full(len(prediction), -1, dtype=np.int64)
-    pred_rles = prediction_rles(prediction)
-    iou = np.asarray(mask_utils.iou(pred_rles, gt_rles, [0] * len(gt_rles)), dtype=float).reshape(
-        len(pred_rles), len(gt_rles))
+    iou = mask_ious(prediction, gt_rles)
     return iou, greedy_match(iou, iou_threshold)
+
+
+def mask_ious(prediction: Prediction, gt_rles: list[dict]) -> np.ndarray:
+    """Mask IoU (pycocotools) of one image's predictions with its ground-truth masks.
+
+    Parameters
+    ----------
+    prediction : training.inference.Prediction
+        The image's D predictions, by descending score.
+    gt_rles : list of dict
+        The G ground-truth masks as pycocotools RLEs (:func:`training.data.ground_truth_rles`).
+
+    Returns
+    -------
+    iou : numpy.ndarray of shape (D, G)
+        Mask IoU of each prediction with each ground-truth crater (zeros when either is empty).
+    """
+    if len(prediction) == 0 or not gt_rles:
+        return np.zeros((len(prediction), len(gt_rles)))
+    pred_rles = prediction_rles(prediction)
+    return np.asarray(mask_utils.iou(pred_rles, gt_rles, [0] * len(gt_rles)), dtype=float).reshape(
+        len(pred_rles), len(gt_rles))
 
 
 # -- training --------------------------------------------------------------------------------------

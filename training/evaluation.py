@@ -43,7 +43,7 @@ from training.checkpoint import (
     validate_checkpoint,
 )
 from training.data import annotations_by_image, ground_truth_rles, load_image, read_grey_image, shown_annotations
-from training.engine import SweepAccumulator, greedy_match, match_image
+from training.engine import SweepAccumulator, greedy_match, mask_ious
 from training.inference import predict, predicted_ellipse, prediction_to_ellipses, sun_in_images
 from training.tiles import TileSettings, detect_coarser_levels, merge_pyramid_levels
 from training.train import pick_validation_ids
@@ -57,6 +57,11 @@ PAPER_TABLE3 = {
 }
 SOLAR_BINS_DEG = (0.0, 30.0, 45.0, 60.0, 75.0, 90.0, 180.0)
 SIZE_BINS_PX = (0.0, 5.0, 10.0, 20.0, 50.0, math.inf)
+#: Bins of a label's contrast (``stella.geometry.visibility.label_contrast``: about 1 for a crater the
+#: image does not show, several for a shadow or a lit wall; 1.3 is the moon detector's training filter).
+CONTRAST_BINS = (0.0, 1.3, 1.6, 2.0, 3.0, math.inf)
+#: The contrast floors of :func:`_f1_by_visibility`: which labels an image plainly shows.
+VISIBILITY_CONTRASTS = (1.3, 1.6, 2.0, 3.0)
 #: The size bins of the calibration (fitted semi-major axis, px; x1.5 steps): a detector's axis and
 #: centre errors grow with the crater (the moon-world detector's masks of craters of 20 px and more
 #: fell 16 % short of their rims), which a constant cannot follow.
@@ -147,12 +152,20 @@ def _evaluate_prediction(image_id: int):
     if not path.is_file():
         raise InputError(f"{path}: image not found (the dataset has no rendered image {int(image_id)})")
     image = load_image(path)
-    anns = shown_annotations(image, _WORKER["annotations"].get(int(image_id), []), *_WORKER["label_filter"])
-    rles = ground_truth_rles(anns)
+    every = _WORKER["annotations"].get(int(image_id), [])
+    anns = shown_annotations(image, every, *_WORKER["label_filter"])
     t0 = time.perf_counter()
     prediction = predict(_WORKER["model"], [image], device=_WORKER["device"])[0]
     seconds = time.perf_counter() - t0
-    iou, matched = match_image(prediction, rles, MATCH_IOU)
+    # IoU with every label of the image; the tables match the shown ones (the same matches as on
+    # their columns alone), and every label's pairs above MATCH_IOU are kept for _f1_by_visibility.
+    shown_ids = {id(a) for a in anns}
+    shown = np.array([id(a) in shown_ids for a in every], dtype=bool)
+    iou_all = mask_ious(prediction, ground_truth_rles(every))
+    iou = iou_all[:, shown]
+    matched = greedy_match(iou, MATCH_IOU)
+    d_pair, g_pair = np.nonzero(iou_all > MATCH_IOU)
+    pairs = np.column_stack([d_pair, g_pair, iou_all[d_pair, g_pair]]).reshape(-1, 3)
     samples_iou = _WORKER.get("samples_iou", MATCH_IOU)
     # The ellipse-error samples' own matching (train calibrate's --match-iou), from the same IoUs.
     sampled = matched if samples_iou == MATCH_IOU else greedy_match(iou, samples_iou)
@@ -165,9 +178,11 @@ def _evaluate_prediction(image_id: int):
         if fit is not None:
             fits[d] = fit
     in_catalogue = np.array([bool(a.get("in_catalogue", True)) for a in anns], dtype=bool)
+    every_contrast = np.array([float(a["contrast"]) if a.get("contrast") is not None else np.nan for a in every],
+                              dtype=float)
     return {"image_id": int(image_id), "scores": prediction.scores, "matched": matched, "sampled": sampled,
-            "gt": gt_ell,
-            "in_catalogue": in_catalogue, "fits": fits, "n_gt": len(rles), "seconds": seconds}, prediction
+            "gt": gt_ell, "contrast": every_contrast[shown], "every_contrast": every_contrast, "pairs": pairs,
+            "in_catalogue": in_catalogue, "fits": fits, "n_gt": int(shown.sum()), "seconds": seconds}, prediction
 
 
 def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: str = "test",
@@ -237,6 +252,8 @@ def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: 
         The report: ``checkpoint``, ``dataset``, ``split``, ``images``, ``threshold``,
         ``threshold_source``, ``checkpoint_threshold``, ``sweep`` (precision, recall, F1 per
         threshold), ``seconds_per_image``, ``table3``, ``by_solar_angle``, ``recall_by_size``,
+        ``recall_by_contrast`` and ``f1_by_visibility`` (:func:`_recall_by_contrast`,
+        :func:`_f1_by_visibility`; where the labels record a contrast),
         ``ellipse_bias_raw_px`` and ``ellipse_quality`` (when there are true positives with
         ellipses; errors in px, angles in deg), ``runtime_s`` and, with ``out``, ``manifest``.
     """
@@ -270,6 +287,10 @@ def evaluate_checkpoint(checkpoint: str | Path, dataset_dir: str | Path, split: 
     report["table3"] = _table3(records, t)
     report["by_solar_angle"] = _by_solar_angle(records, t)
     report["recall_by_size"] = _recall_by_size(records, t)
+    for key, table in (("recall_by_contrast", _recall_by_contrast(records, t)),
+                       ("f1_by_visibility", _f1_by_visibility(records, t))):
+        if table is not None:  # where the labels record their contrast
+            report[key] = table
     errors, raw_rows = _true_positive_errors(records, t, ckpt, sun)
     if samples is not None:
         samples.extend(raw_rows if not samples_catalogue_only and samples_iou == MATCH_IOU else
@@ -385,6 +406,119 @@ def _recall_by_size(records: list[dict], t: float) -> list[dict]:
                 size_rows[k][1] += int(found[gi])
     return [{"a_px": [SIZE_BINS_PX[k], SIZE_BINS_PX[k + 1]], "ground_truth": g, "recall": f / g if g else None}
             for k, (g, f) in size_rows.items()]
+
+
+def _recall_by_contrast(records: list[dict], t: float) -> dict | None:
+    """Recall at threshold ``t`` by how plainly the image shows each labelled crater (its ``contrast``,
+    ``CONTRAST_BINS``) and by its semi-major axis (``SIZE_BINS_PX``): which labels a detector misses,
+    the faint ones or the plain ones. Labels without a contrast (annotations made without images)
+    or without an ellipse are counted apart; None when no label has one, or when a record predates the contrast."""
+    if not records or any("contrast" not in rec for rec in records):
+        return None
+    n_size, n_contrast = len(SIZE_BINS_PX) - 1, len(CONTRAST_BINS) - 1
+    labels = np.zeros((n_size, n_contrast), dtype=int)
+    found = np.zeros((n_size, n_contrast), dtype=int)
+    unknown = 0
+    for rec in records:
+        _, tp_mask = _at_threshold(rec, t)
+        hit = np.zeros(rec["gt"].shape[0], dtype=bool)
+        hit[rec["matched"][tp_mask]] = True
+        a, contrast = rec["gt"][:, 2], rec["contrast"]
+        known = np.isfinite(a) & np.isfinite(contrast)
+        unknown += int((~known).sum())
+        i = np.searchsorted(SIZE_BINS_PX, a[known], side="right") - 1
+        j = np.clip(np.searchsorted(CONTRAST_BINS, contrast[known], side="right") - 1, 0, n_contrast - 1)
+        np.add.at(labels, (i, j), 1)
+        np.add.at(found, (i, j), hit[known].astype(int))
+    if not labels.any():
+        return None
+    column_labels, column_found = labels.sum(axis=0), found.sum(axis=0)
+    return {"contrast_edges": [float(e) for e in CONTRAST_BINS], "a_px_edges": [float(e) for e in SIZE_BINS_PX],
+            "ground_truth": labels.tolist(),
+            "recall": [[f / g if g else None for f, g in zip(fr, gr)] for fr, gr in zip(found.tolist(), labels.tolist())],
+            "ground_truth_by_contrast": column_labels.tolist(),
+            "recall_by_contrast": [f / g if g else None for f, g in zip(column_found.tolist(), column_labels.tolist())],
+            "labels_without_contrast": unknown}
+
+
+def _f1_by_visibility(records: list[dict], t: float, contrasts: Sequence[float] | None = None) -> list[dict] | None:
+    """P, R and F1 at threshold ``t`` against the labels of contrast at least C (at any size), for each
+    C of ``contrasts``: the craters an image plainly shows. The fainter labels are ignored, not
+    dropped: a detection that matches no scored label but one of them (mask IoU > ``MATCH_IOU``) is
+    neither a true nor a false positive (COCO's treatment of its crowd regions). Every label of each
+    image enters, also those the checkpoint's training filter leaves out of the other tables. None
+    when a record predates the pairs or a label has no contrast. ``contrasts``: None for
+    ``VISIBILITY_CONTRASTS``."""
+    contrasts = VISIBILITY_CONTRASTS if contrasts is None else contrasts
+    if not records or any("pairs" not in rec for rec in records):
+        return None
+    if any(not np.isfinite(rec["every_contrast"]).all() for rec in records):
+        return None
+    rows = []
+    for c in contrasts:
+        tp = fp = ignored = labels = 0
+        for rec in records:
+            scored = rec["every_contrast"] >= c
+            labels += int(scored.sum())
+            keep = np.flatnonzero(rec["scores"] >= t)  # by descending score
+            by_detection: dict[int, list] = {}
+            for d, g, value in rec["pairs"]:
+                by_detection.setdefault(int(d), []).append((value, int(g)))
+            free = scored.copy()
+            for d in keep:
+                candidates = by_detection.get(int(d), [])
+                best = max(((v, g) for v, g in candidates if free[g]), default=None)
+                if best is not None:
+                    free[best[1]] = False
+                    tp += 1
+                elif any(not scored[g] for _, g in candidates):
+                    ignored += 1
+                else:
+                    fp += 1
+        precision, recall, f1 = _prf(tp, tp + fp, labels)
+        rows.append({"min_contrast": float(c), "labels": labels, "true_positives": tp, "false_positives": fp,
+                     "ignored_detections": ignored, "precision": precision, "recall": recall, "f1": f1})
+    return rows
+
+
+def format_f1_by_visibility(rows: list[dict]) -> str:
+    """One line: F1 (P / R) against the labels of each contrast floor, fainter ones ignored.
+
+    Parameters
+    ----------
+    rows : list of dict
+        :func:`_f1_by_visibility`'s rows (``min_contrast``, ``labels``, ``precision``, ``recall``, ``f1``).
+
+    Returns
+    -------
+    str
+        The line.
+    """
+    cells = ", ".join(f"{r['min_contrast']:g}: {r['f1']:.3f} ({r['precision']:.3f} / {r['recall']:.3f}, "
+                      f"{r['labels']} labels)" for r in rows)
+    return f"F1 (P / R) on the labels of contrast >= C at any size, fainter ones ignored: {cells}"
+
+
+def format_recall_by_contrast(table: dict) -> str:
+    """One line: the recall of each contrast bin over every size (labels in brackets).
+
+    Parameters
+    ----------
+    table : dict
+        :func:`_recall_by_contrast`'s table.
+
+    Returns
+    -------
+    str
+        The line; bins without labels are left out.
+    """
+    edges = table["contrast_edges"]
+    cells = []
+    for k, (recall, n) in enumerate(zip(table["recall_by_contrast"], table["ground_truth_by_contrast"])):
+        if n:
+            span = f">= {edges[k]:g}" if math.isinf(edges[k + 1]) else f"{edges[k]:g}-{edges[k + 1]:g}"
+            cells.append(f"{span}: {recall:.3f} ({n})")
+    return "recall by label contrast: " + ", ".join(cells)
 
 
 def _true_positive_errors(records: list[dict], t: float, ckpt: dict, sun: dict,
@@ -814,6 +948,10 @@ def format_table3(report: dict) -> str:
     if report.get("min_label_contrast"):
         lines.append(f"labels: those the images show (contrast >= {report['min_label_contrast']:g}, the checkpoint's "
                      "training filter)")
+    if report.get("recall_by_contrast"):
+        lines.append(format_recall_by_contrast(report["recall_by_contrast"]))
+    if report.get("f1_by_visibility"):
+        lines.append(format_f1_by_visibility(report["f1_by_visibility"]))
     quality = report.get("ellipse_quality")
     if quality and quality.get("axis_ratio_fit"):
         lines.append(f"ellipses of the {quality['true_positives']} true positives (medians): centre error "

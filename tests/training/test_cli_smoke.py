@@ -46,7 +46,10 @@ def test_train_cda_writes_best_last_history_manifest_and_tensorboard(smoke_run):
     assert any(p.name.startswith("events.out.tfevents") for p in (smoke_run / "tb").iterdir())
 
 
-def test_train_evaluate_reports_table3_on_the_test_split(smoke_run, smoke_dataset, tmp_path, run_cli):
+def test_train_evaluate_reports_table3_on_the_test_split(smoke_run, smoke_dataset, tmp_path, run_cli, monkeypatch):
+    from training import evaluation
+
+    monkeypatch.setattr(evaluation, "VISIBILITY_CONTRASTS", (0.0, 2.0))  # a floor below every label first
     out = tmp_path / "cda_metrics.json"
     code, stdout, err = run_cli(train_app(), ["evaluate", "--checkpoint", smoke_run / "best.pt", "--dataset",
                                               smoke_dataset, "--split", "test", "--out", out, "--no-progress"])
@@ -59,6 +62,19 @@ def test_train_evaluate_reports_table3_on_the_test_split(smoke_run, smoke_datase
     assert report["images"] == len(test_ids) == 3
     assert report["table3"]["ground_truth_per_image"] == pytest.approx(n_gt / 3)
     assert sum(row["ground_truth"] for row in report["recall_by_size"]) == n_gt
+    # Every label in one contrast cell (the smoke set's masks were made from its renders) or counted apart.
+    with_contrast = sum(a.get("contrast") is not None for a in coco["annotations"] if int(a["image_id"]) in test_ids)
+    by_contrast = report["recall_by_contrast"]
+    assert sum(map(sum, by_contrast["ground_truth"])) == sum(by_contrast["ground_truth_by_contrast"]) == with_contrast > 0
+    assert by_contrast["labels_without_contrast"] == n_gt - with_contrast
+    assert "recall by label contrast: " in stdout
+    # The smoke checkpoint keeps every label (no training filter), so the floor 0 scores them all and
+    # nothing is ignored: the visibility table's first row is Table 3 itself.
+    first = report["f1_by_visibility"][0]
+    assert first["labels"] == n_gt and first["ignored_detections"] == 0
+    assert (first["precision"], first["recall"], first["f1"]) == pytest.approx(
+        (report["table3"]["precision"], report["table3"]["recall"], report["table3"]["f1"]))
+    assert "fainter ones ignored" in stdout
     k = report["sweep"]["threshold"].index(report["threshold"])
     assert report["table3"]["detections_per_image"] == pytest.approx(report["sweep"]["detections"][k] / 3)
     assert report["table3"]["f1"] == pytest.approx(max(report["sweep"]["f1"]))

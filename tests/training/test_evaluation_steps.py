@@ -39,6 +39,53 @@ def test_recall_by_size_of_an_empty_bin_is_none():
     assert [row["recall"] for row in table] == [None, None, None, 1.0, None]
 
 
+def test_recall_by_contrast_counts_the_found_craters_of_each_contrast_and_size():
+    # Labels: a faint 7 px crater (1.1), two plain 7 px ones (2.5, one found), a plain 30 px one (4.0, found),
+    # and one without a contrast (NaN: counted apart). The faint one's detection is below the threshold.
+    gt = _gt(7, 7, 7, 30, 7)
+    rec = {**_record(0, [0.9, 0.8, 0.3], [1, 3, 0], gt), "contrast": np.array([1.1, 2.5, 2.5, 4.0, np.nan])}
+    table = evaluation._recall_by_contrast([rec], 0.5)
+    assert table["contrast_edges"] == list(evaluation.CONTRAST_BINS) and table["a_px_edges"] == list(SIZE_BINS_PX)
+    i7, i30 = 1, 3  # the 5-10 px and 20-50 px rows
+    j_faint, j_plain, j_plainest = 0, 3, 4  # < 1.3, 2-3, >= 3
+    assert table["ground_truth"][i7][j_faint] == 1 and table["recall"][i7][j_faint] == 0.0
+    assert table["ground_truth"][i7][j_plain] == 2 and table["recall"][i7][j_plain] == 0.5
+    assert table["ground_truth"][i30][j_plainest] == 1 and table["recall"][i30][j_plainest] == 1.0
+    assert table["recall"][0][0] is None  # an empty cell
+    assert table["ground_truth_by_contrast"] == [1, 0, 0, 2, 1]
+    assert table["recall_by_contrast"] == [0.0, None, None, 0.5, 1.0]
+    assert table["labels_without_contrast"] == 1
+    line = evaluation.format_recall_by_contrast(table)
+    assert line == "recall by label contrast: 0-1.3: 0.000 (1), 2-3: 0.500 (2), >= 3: 1.000 (1)"
+    # Records from before the contrast (resumed chunks) give no table rather than a wrong one.
+    assert evaluation._recall_by_contrast([rec, _record(1, [0.9], [0], _gt(7))], 0.5) is None
+
+
+def test_f1_by_visibility_scores_the_plain_labels_and_ignores_the_detections_on_faint_ones():
+    # Labels of contrast 3.5, 2.5, 1.4 and 1.1 (the last one left out of the tables by a training filter);
+    # detections by score: d0 on the 3.5 label, d1 on the 1.4 label, d2 on the 1.1 label, d3 on nothing,
+    # d4 on the 2.5 label but below the threshold; d5 on the 3.5 label too (a duplicate: no free label left).
+    rec = {**_record(0, [0.9, 0.8, 0.7, 0.6, 0.2, 0.55], [0, 2, -1, -1, 1, -1], _gt(7, 7, 7)),
+           "every_contrast": np.array([3.5, 2.5, 1.4, 1.1]),
+           "pairs": np.array([[0, 0, 0.8], [1, 2, 0.7], [2, 3, 0.6], [4, 1, 0.9], [5, 0, 0.6]])}
+    rows = {r["min_contrast"]: r for r in evaluation._f1_by_visibility([rec], 0.5, contrasts=(1.0, 1.3, 2.0, 3.0))}
+    # Every label scored: d0, d1, d2 true; d3 and d5 false; the 2.5 label missed.
+    assert (rows[1.0]["true_positives"], rows[1.0]["false_positives"], rows[1.0]["ignored_detections"]) == (3, 2, 0)
+    assert rows[1.0]["labels"] == 4 and rows[1.0]["recall"] == pytest.approx(3 / 4)
+    # >= 2: d1 and d2 sit on faint labels and are ignored; d0 true; d3, d5 false.
+    assert (rows[2.0]["true_positives"], rows[2.0]["false_positives"], rows[2.0]["ignored_detections"]) == (1, 2, 2)
+    assert rows[2.0]["precision"] == pytest.approx(1 / 3) and rows[2.0]["recall"] == pytest.approx(1 / 2)
+    assert rows[2.0]["f1"] == pytest.approx(2 * (1 / 3) * (1 / 2) / (1 / 3 + 1 / 2))
+    # >= 3: d5's only pair is the scored label d0 took, so it stays false.
+    assert (rows[3.0]["true_positives"], rows[3.0]["false_positives"], rows[3.0]["ignored_detections"]) == (1, 2, 2)
+    assert rows[1.3]["ignored_detections"] == 1  # only d2, on the 1.1 label
+    line = evaluation.format_f1_by_visibility(list(rows.values()))
+    assert line.startswith("F1 (P / R) on the labels of contrast >= C at any size, fainter ones ignored: 1: 0.667 ")
+    # A record without the pairs (a resumed chunk from before them), or a label without a contrast: no table.
+    assert evaluation._f1_by_visibility([_record(0, [0.9], [0], _gt(7))], 0.5) is None
+    assert evaluation._f1_by_visibility([{**rec, "every_contrast": np.array([3.5, np.nan, 1.4, 1.1])}], 0.5) is None
+
+
 def test_the_solar_angle_table_bins_images_and_leaves_out_unknown_suns():
     a = _record(0, [0.9, 0.8, 0.1], [0, -1, 1], _gt(10, 10), solar=20.0)  # 2 kept, 1 TP, 2 GT
     b = _record(1, [0.9, 0.9], [0, 1], _gt(10, 10, 10), solar=50.0)  # 2 kept, 2 TP, 3 GT
