@@ -100,7 +100,8 @@ GALLERY_CROP_PX = 100
 def gallery_labels(labels: dict, edges, per_bin: int, a_range=GALLERY_A_PX, size_px=(1024, 1024),
                    crop_px: int = GALLERY_CROP_PX, seed: int = 0) -> list[np.ndarray]:
     """Row indices of ``labels`` (``gt_ellipses.parquet`` columns) to show, per contrast bin of ``edges``:
-    up to ``per_bin`` labels of semi-major axis in ``a_range`` whose crop lies inside the image, drawn
+    up to ``per_bin`` labels of semi-major axis in ``a_range`` whose crop lies inside the image
+    (``size_px``: height, width), drawn
     without replacement by ``seed`` (sorted, so a bin's pick does not depend on the order of the rows)."""
     rng = np.random.default_rng(seed)
     a, c = np.asarray(labels["a_px"], dtype=float), np.asarray(labels["contrast"], dtype=float)
@@ -127,7 +128,9 @@ def write_contrast_gallery(dataset_dir: Path, out: Path, per_bin: int = 6, seed:
     from training.evaluation import CONTRAST_BINS
 
     labels = pq.read_table(dataset_dir / "gt_ellipses.parquet").to_pydict()
-    picks = gallery_labels(labels, CONTRAST_BINS, per_bin, seed=seed)
+    camera = json.loads((dataset_dir / "camera.json").read_text())
+    picks = gallery_labels(labels, CONTRAST_BINS, per_bin, size_px=(int(camera["height_px"]), int(camera["width_px"])),
+                           seed=seed)
     fig, axes = plt.subplots(len(picks), 2 * per_bin, figsize=(2 * per_bin * 1.1, len(picks) * 1.25), squeeze=False)
     half = GALLERY_CROP_PX // 2
     for i, rows in enumerate(picks):

@@ -933,21 +933,23 @@ def write_report(run_dir: Path, dataset: Dataset, detector: str, config, catalog
                 note += " Thresholds by level, finest first: " + " / ".join(f"{t:.2f}" for t in per_level) + "."
         sections.append(("Crater detection (the paper's Table 3)", markdown_table(CDA_HEADER, rows) + "\n\n" + note,
                          html_table(CDA_HEADER, rows) + f"<p>{inline_markdown_to_html(note)}</p>"))
+        parts = []  # (markdown, html) of the tables of which labels the detector finds
         if cda.get("recall_by_contrast"):
             header, rows = contrast_rows(cda["recall_by_contrast"])
             note = ("Recall of the labels by how plainly the image shows them (the contrast of `gt_ellipses.parquet`: "
                     "the spread of grey levels inside the crater over the spread around it; about 1 where the image "
                     "shows nothing) and by semi-major axis; labels in brackets.")
-            md_body, html_body = markdown_table(header, rows) + "\n\n" + note, html_table(header, rows)
-            html_body += f"<p>{inline_markdown_to_html(note)}</p>"
-            if cda.get("f1_by_visibility"):
-                header, rows = visibility_rows(cda["f1_by_visibility"])
-                note = ("The same detections against the labels of contrast C or more at any size, every label of "
-                        "the images included; a detection on a fainter label only is ignored, neither true nor "
-                        "false.")
-                md_body += "\n\n" + markdown_table(header, rows) + "\n\n" + note
-                html_body += html_table(header, rows) + f"<p>{inline_markdown_to_html(note)}</p>"
-            sections.append(("Which craters it finds", md_body, html_body))
+            parts.append((markdown_table(header, rows) + "\n\n" + note,
+                          html_table(header, rows) + f"<p>{inline_markdown_to_html(note)}</p>"))
+        if cda.get("f1_by_visibility"):
+            header, rows = visibility_rows(cda["f1_by_visibility"])
+            note = ("The same detections against the labels of contrast C or more at any size, every label of the "
+                    "images included; a detection on a fainter label only is ignored, neither true nor false.")
+            parts.append((markdown_table(header, rows) + "\n\n" + note,
+                          html_table(header, rows) + f"<p>{inline_markdown_to_html(note)}</p>"))
+        if parts:
+            sections.append(("Which craters it finds", "\n\n".join(md for md, _ in parts),
+                             "".join(body for _, body in parts)))
     rows = pose_table_rows(metrics)
     sections.append(("Pose errors", markdown_table(POSE_HEADER, rows), html_table(POSE_HEADER, rows)))
     comparison = _comparison_section(run_dir, metrics) if getattr(config, "prior", "fixed") == "sequential" else None

@@ -178,7 +178,7 @@ def test_the_smoke_evaluation_with_a_checkpoint_reports_table3(smoke, tmp_path, 
     assert "Crater detection (the paper's Table 3)" in report
     # The smoke renders record every label's contrast: the recall by contrast and the F1 on the plain labels.
     by_contrast = cda["recall_by_contrast"]
-    assert sum(by_contrast["ground_truth_by_contrast"]) + by_contrast["labels_without_contrast"] == round(
+    assert sum(by_contrast["ground_truth_by_contrast"]) + by_contrast["labels_unbinned"] == round(
         cda["table3"]["ground_truth_per_image"] * cda["images"])
     assert "## Which craters it finds" in report and "| labels of contrast >= |" in report
     assert [row["min_contrast"] for row in cda["f1_by_visibility"]] == [1.3, 1.6, 2.0, 3.0]

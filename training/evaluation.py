@@ -412,7 +412,8 @@ def _recall_by_contrast(records: list[dict], t: float) -> dict | None:
     """Recall at threshold ``t`` by how plainly the image shows each labelled crater (its ``contrast``,
     ``CONTRAST_BINS``) and by its semi-major axis (``SIZE_BINS_PX``): which labels a detector misses,
     the faint ones or the plain ones. Labels without a contrast (annotations made without images)
-    or without an ellipse are counted apart; None when no label has one, or when a record predates the contrast."""
+    or without an ellipse are counted apart (``labels_unbinned``); None when no label has one, or
+    when a record predates the contrast."""
     if not records or any("contrast" not in rec for rec in records):
         return None
     n_size, n_contrast = len(SIZE_BINS_PX) - 1, len(CONTRAST_BINS) - 1
@@ -438,7 +439,7 @@ def _recall_by_contrast(records: list[dict], t: float) -> dict | None:
             "recall": [[f / g if g else None for f, g in zip(fr, gr)] for fr, gr in zip(found.tolist(), labels.tolist())],
             "ground_truth_by_contrast": column_labels.tolist(),
             "recall_by_contrast": [f / g if g else None for f, g in zip(column_found.tolist(), column_labels.tolist())],
-            "labels_without_contrast": unknown}
+            "labels_unbinned": unknown}
 
 
 def _f1_by_visibility(records: list[dict], t: float, contrasts: Sequence[float] | None = None) -> list[dict] | None:
@@ -454,22 +455,26 @@ def _f1_by_visibility(records: list[dict], t: float, contrasts: Sequence[float] 
         return None
     if any(not np.isfinite(rec["every_contrast"]).all() for rec in records):
         return None
+    pairs_by_detection = []  # per record: detection -> [(IoU, label), ...] above the gate
+    for rec in records:
+        by_detection: dict[int, list] = {}
+        for d, g, value in rec["pairs"]:
+            by_detection.setdefault(int(d), []).append((float(value), int(g)))
+        pairs_by_detection.append(by_detection)
     rows = []
     for c in contrasts:
         tp = fp = ignored = labels = 0
-        for rec in records:
+        for rec, by_detection in zip(records, pairs_by_detection):
             scored = rec["every_contrast"] >= c
             labels += int(scored.sum())
             keep = np.flatnonzero(rec["scores"] >= t)  # by descending score
-            by_detection: dict[int, list] = {}
-            for d, g, value in rec["pairs"]:
-                by_detection.setdefault(int(d), []).append((value, int(g)))
             free = scored.copy()
             for d in keep:
                 candidates = by_detection.get(int(d), [])
-                best = max(((v, g) for v, g in candidates if free[g]), default=None)
+                # the free label of largest IoU, the lowest index on a tie (as greedy_match's argmax)
+                best = max(((v, -g) for v, g in candidates if free[g]), default=None)
                 if best is not None:
-                    free[best[1]] = False
+                    free[-best[1]] = False
                     tp += 1
                 elif any(not scored[g] for _, g in candidates):
                     ignored += 1

@@ -66,7 +66,7 @@ def test_train_evaluate_reports_table3_on_the_test_split(smoke_run, smoke_datase
     with_contrast = sum(a.get("contrast") is not None for a in coco["annotations"] if int(a["image_id"]) in test_ids)
     by_contrast = report["recall_by_contrast"]
     assert sum(map(sum, by_contrast["ground_truth"])) == sum(by_contrast["ground_truth_by_contrast"]) == with_contrast > 0
-    assert by_contrast["labels_without_contrast"] == n_gt - with_contrast
+    assert by_contrast["labels_unbinned"] == n_gt - with_contrast
     assert "recall by label contrast: " in stdout
     # The smoke checkpoint keeps every label (no training filter), so the floor 0 scores them all and
     # nothing is ignored: the visibility table's first row is Table 3 itself.
@@ -218,3 +218,29 @@ def test_stella_detect_on_an_empty_image_folder_gives_one_error_line(smoke_run, 
                                           tmp_path / "empty", "--out", tmp_path / "d.parquet", "--no-progress"])
     assert code == 2
     assert err.strip().splitlines() == [f"error: {tmp_path / 'empty'}: no PNG or TIFF images"]
+
+
+def test_table3_with_a_label_filter_matches_only_the_kept_labels(smoke_run, smoke_dataset, tmp_path, monkeypatch):
+    """A checkpoint trained with a contrast filter is scored on the labels it keeps: Table 3's matches are those
+    of the kept labels' columns alone, the same true positives the visibility table finds at that floor."""
+    from training import evaluation
+    from training.checkpoint import save_checkpoint
+
+    coco = json.loads((smoke_dataset / "annotations.json").read_text())
+    contrasts = np.sort([a["contrast"] for a in coco["annotations"]])
+    gaps = np.diff(contrasts)
+    middle = slice(len(gaps) // 4, 3 * len(gaps) // 4)  # the floor in the widest gap of the middle half
+    k = len(gaps) // 4 + int(np.argmax(gaps[middle]))
+    floor = float((contrasts[k] + contrasts[k + 1]) / 2)
+    ckpt = load_checkpoint(smoke_run / "best.pt")
+    config = {**ckpt["config"], "data": {**ckpt["config"]["data"], "min_label_contrast": floor,
+                                         "label_contrast_below_px": None}}
+    filtered = tmp_path / "filtered.pt"
+    save_checkpoint(filtered, {**ckpt, "config": config})
+    monkeypatch.setattr(evaluation, "VISIBILITY_CONTRASTS", (floor,))
+    report = evaluation.evaluate_checkpoint(filtered, smoke_dataset, split="all", threshold=0.05, progress=False)
+    row = report["f1_by_visibility"][0]
+    images = report["images"]
+    kept = round(report["table3"]["ground_truth_per_image"] * images)
+    assert 0 < kept < len(contrasts) and row["labels"] == kept
+    assert row["true_positives"] == round(report["table3"]["true_positives_per_image"] * images) > 0

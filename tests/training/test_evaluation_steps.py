@@ -54,7 +54,7 @@ def test_recall_by_contrast_counts_the_found_craters_of_each_contrast_and_size()
     assert table["recall"][0][0] is None  # an empty cell
     assert table["ground_truth_by_contrast"] == [1, 0, 0, 2, 1]
     assert table["recall_by_contrast"] == [0.0, None, None, 0.5, 1.0]
-    assert table["labels_without_contrast"] == 1
+    assert table["labels_unbinned"] == 1
     line = evaluation.format_recall_by_contrast(table)
     assert line == "recall by label contrast: 0-1.3: 0.000 (1), 2-3: 0.500 (2), >= 3: 1.000 (1)"
     # Records from before the contrast (resumed chunks) give no table rather than a wrong one.
@@ -84,6 +84,32 @@ def test_f1_by_visibility_scores_the_plain_labels_and_ignores_the_detections_on_
     # A record without the pairs (a resumed chunk from before them), or a label without a contrast: no table.
     assert evaluation._f1_by_visibility([_record(0, [0.9], [0], _gt(7))], 0.5) is None
     assert evaluation._f1_by_visibility([{**rec, "every_contrast": np.array([3.5, np.nan, 1.4, 1.1])}], 0.5) is None
+
+
+def test_f1_by_visibility_rematches_from_the_pairs_as_greedy_matching_on_the_scored_labels_would():
+    from training.engine import greedy_match
+
+    rng = np.random.default_rng(11)
+    for trial in range(300):
+        n_det, n_gt = rng.integers(0, 9), rng.integers(0, 7)
+        # IoUs on a coarse grid, so that ties (two labels of equal IoU for one detection) are common.
+        iou = np.round(rng.choice([0.0, 0.0, 0.3, 0.55, 0.6, 0.7, 0.9], (n_det, n_gt)), 2)
+        contrast = rng.choice([1.1, 1.5, 2.5, 3.5], n_gt)
+        scores = np.sort(rng.random(n_det))[::-1]
+        d, g = np.nonzero(iou > 0.5)
+        rec = {**_record(0, scores, np.full(n_det, -1), np.zeros((n_gt, 5))), "every_contrast": contrast,
+               "pairs": np.column_stack([d, g, iou[d, g]]).reshape(-1, 3)}
+        t = 0.3
+        for row in evaluation._f1_by_visibility([rec], t, contrasts=(1.3, 2.0, 3.0)):
+            scored = contrast >= row["min_contrast"]
+            kept = iou[scores >= t]
+            matched = greedy_match(kept[:, scored], 0.5)
+            on_faint = (kept[:, ~scored] > 0.5).any(axis=1)
+            expected = (int((matched >= 0).sum()), int(((matched < 0) & ~on_faint).sum()),
+                        int(((matched < 0) & on_faint).sum()))
+            got = (row["true_positives"], row["false_positives"], row["ignored_detections"])
+            assert got == expected, (trial, row["min_contrast"])
+            assert row["labels"] == int(scored.sum())
 
 
 def test_the_solar_angle_table_bins_images_and_leaves_out_unknown_suns():
