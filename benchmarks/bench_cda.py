@@ -8,17 +8,16 @@ Two test sets the detector never trained on, rendered here (cached in ``--out-di
   zenith at the boresight), over the embedded world.
 
 For each: precision, recall, F1, detections and true positives per image at the checkpoint's
-threshold (one-to-one matching at mask IoU > 0.5), F1 by solar-angle bin, recall by label contrast and
-size (which labels it misses: the faint or the plain ones) and F1 on the plainly shown labels alone,
-CPU inference time
-per image on one core, and what its detections give ``stella locate`` (images posed, median
-position error), through ``stella evaluate``. Prints a table and writes JSON.
+threshold (one-to-one matching at mask IoU > 0.5), F1 by solar-angle bin, recall by label contrast
+and size (which labels it misses: the faint or the plain ones), F1 on the plainly shown labels
+alone, CPU inference time per image on one core, and what its detections give ``stella locate``
+(images posed, median position error), through ``stella evaluate``. Prints a table and writes JSON.
 
     python benchmarks/bench_cda.py --checkpoint checkpoints/cda_cpu.pt --images 40
 
 ``--contrast-gallery PNG`` draws the CRESENT+-like set's labels by contrast bin (which ones the
-renders plainly show). ``--world moon`` renders both sets in the moon world; ``--set KEY=VALUE`` (repeatable) overrides their
-dataset config further, e.g. ``--set catalogue.synthetic.crest_rims=true`` (docs/world.md, "Rim crests"),
+renders plainly show). ``--world moon`` renders both sets in the moon world; ``--set KEY=VALUE``
+(repeatable) overrides their dataset config further, e.g. ``--set catalogue.synthetic.crest_rims=true`` (docs/world.md, "Rim crests"),
 in a cache folder of its own.
 """
 
@@ -118,39 +117,35 @@ def gallery_labels(labels: dict, edges, per_bin: int, a_range=GALLERY_A_PX, size
 def write_contrast_gallery(dataset_dir: Path, out: Path, per_bin: int = 6, seed: int = 0) -> Path:
     """A picture of the test set's labels by contrast bin (rows), each crater twice: as rendered and with
     its label drawn. Shows which labels an image plainly shows (``training.evaluation.CONTRAST_BINS``)."""
-    import cv2
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import pyarrow.parquet as pq
 
+    from training.data import read_grey_image
     from training.evaluation import CONTRAST_BINS
+    from training.tensorboard import draw_ellipses
 
     labels = pq.read_table(dataset_dir / "gt_ellipses.parquet").to_pydict()
     camera = json.loads((dataset_dir / "camera.json").read_text())
     picks = gallery_labels(labels, CONTRAST_BINS, per_bin, size_px=(int(camera["height_px"]), int(camera["width_px"])),
                            seed=seed)
     fig, axes = plt.subplots(len(picks), 2 * per_bin, figsize=(2 * per_bin * 1.1, len(picks) * 1.25), squeeze=False)
+    for ax in axes.flat:
+        ax.set_xticks([])
+        ax.set_yticks([])
     half = GALLERY_CROP_PX // 2
     for i, rows in enumerate(picks):
         lo, hi = CONTRAST_BINS[i], CONTRAST_BINS[i + 1]
         axes[i, 0].set_ylabel(f">= {lo:g}" if np.isinf(hi) else f"{lo:g}-{hi:g}", fontsize=9)
-        for k in range(per_bin):
-            for j in (0, 1):
-                axes[i, 2 * k + j].set_xticks([])
-                axes[i, 2 * k + j].set_yticks([])
-            if k >= len(rows):
-                continue
-            r = int(rows[k])
-            image = cv2.imread(str(dataset_dir / "images" / f"{int(labels['image_id'][r]):06d}.png"),
-                               cv2.IMREAD_GRAYSCALE)
+        for k, r in enumerate(int(r) for r in rows):
+            image = read_grey_image(dataset_dir / "images" / f"{int(labels['image_id'][r]):06d}.png")
             x, y = int(round(labels["x_px"][r])), int(round(labels["y_px"][r]))
-            crop = image[y - half:y + half, x - half:x + half]
-            drawn = cv2.cvtColor(crop, cv2.COLOR_GRAY2RGB)
-            centre = (float(labels["x_px"][r] - (x - half)), float(labels["y_px"][r] - (y - half)))
-            axes_px = (2 * float(labels["a_px"][r]), 2 * float(labels["b_px"][r]))
-            cv2.ellipse(drawn, (centre, axes_px, float(np.degrees(labels["theta_rad"][r]))), (0, 255, 0), 1)
+            crop = np.ascontiguousarray(image[y - half:y + half, x - half:x + half])
+            drawn = np.repeat(crop[:, :, None], 3, axis=2)
+            label = [labels[key][r] for key in ("x_px", "y_px", "a_px", "b_px", "theta_rad")]
+            draw_ellipses(drawn, np.array(label) - [x - half, y - half, 0.0, 0.0, 0.0], (0, 255, 0))
             axes[i, 2 * k].imshow(crop, cmap="gray", vmin=0, vmax=255)
             axes[i, 2 * k + 1].imshow(drawn)
     fig.suptitle(f"labels of {GALLERY_A_PX[0]:g}-{GALLERY_A_PX[1]:g} px semi-major axis by contrast (rows): "
